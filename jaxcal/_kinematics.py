@@ -32,22 +32,23 @@ def _lift(value):
     return jnp.asarray(value)[None, ...]
 
 
-def _mix(u, v, angle):
-    """(c u + s v, c v - s u): the two columns an axis rotation by ``angle`` touches."""
-    c, s = _lift(jnp.cos(angle)), _lift(jnp.sin(angle))
+def _mix(u, v, trig):
+    """(c u + s v, c v - s u): the two columns an axis rotation with (cos, sin) touches."""
+    c, s = _lift(trig[0]), _lift(trig[1])
     return c * u + s * v, c * v - s * u
 
 
-def _rotate(frame: Frame, axis: int, angle) -> Frame:
-    """Right-multiply by Rot(axis, angle); the axis column itself is unchanged."""
+def _rotate(frame: Frame, axis: int, trig) -> Frame:
+    """Right-multiply by Rot(axis, angle), given (cos, sin) of the angle; the axis column
+    itself is unchanged."""
     x, y, z, p = frame
     if axis == 0:
-        y, z = _mix(y, z, angle)
+        y, z = _mix(y, z, trig)
     elif axis == 1:
         # Rot(y, b): new x = c x - s z, new z = s x + c z, i.e. _mix(z, x).
-        z, x = _mix(z, x, angle)
+        z, x = _mix(z, x, trig)
     else:
-        x, y = _mix(x, y, angle)
+        x, y = _mix(x, y, trig)
     return x, y, z, p
 
 
@@ -64,8 +65,8 @@ def _identity(batch_ndim: int) -> Frame:
 
 def _factors(structure: RobotStructure, params, joints, with_joints: bool = False):
     """The chain's elementary factors in order, as (kind, frame axis, value); with
-    ``with_joints``, a 4th entry (joint index, d value / d reading) on each joint's variable
-    factor and None elsewhere."""
+    ``with_joints``, a 4th entry (joint index, rate, offset, reading) on each joint's variable
+    factor, value = offset + rate * reading with rate = 1 + k_j, and None elsewhere."""
     index = structure.index
     out = [("rot", 2, params[index["theta0"]], None), ("trans", 2, params[index["r0"]], None)]
     for j, slots in enumerate(structure.frame_slots, start=1):
@@ -81,14 +82,58 @@ def _factors(structure: RobotStructure, params, joints, with_joints: bool = Fals
         theta, r = params[slots["theta"]], params[slots["r"]]
         theta_joint = r_joint = None
         if not is_tool:
+            # rate stays the Python float 1.0 without a gain, so no per-reading product is made
             rate = 1.0 + params[slots["k"]] if "k" in slots else 1.0
-            q = rate * joints[j - 1]
+            reading = joints[j - 1]
             if structure.joint_types[j - 1] == PRISMATIC:
-                r, r_joint = r + q, (j - 1, rate)
+                r_joint = (j - 1, rate, r, reading)
+                r = r + rate * reading
             else:
-                theta, theta_joint = theta + q, (j - 1, rate)
+                theta_joint = (j - 1, rate, theta, reading)
+                theta = theta + rate * reading
         out += [("rot", 2, theta, theta_joint), ("trans", 2, r, r_joint)]
     return out if with_joints else [f[:3] for f in out]
+
+
+def _stored(x: jax.Array) -> jax.Array:
+    """``x`` itself, through a product with the identity matrix along its first axis.
+
+    Why: XLA's CPU backend fuses elementwise producers into every consumer loop, so the
+    trigonometry of the joint readings would be recomputed once per output entry of the chain
+    (12 times for a frame, 31 x more under `jacfwd`); a matrix product is never fused, so its
+    result is computed once and stored. `jax.lax.optimization_barrier` does not survive CPU
+    compilation here. Measured: jaxcal.dgm 0.55 -> 0.14 us per configuration (PUMA 560,
+    N = 100,000). The readings are data, so under `jacfwd` in the parameters the product has
+    no tangent to carry.
+    """
+    return jnp.tensordot(jnp.eye(x.shape[0], dtype=x.dtype), x, axes=1)
+
+
+def _rotation_trig(factors) -> list:
+    """(cos, sin) of every rotation factor's angle, in factor order (None for translations).
+
+    A joint angle theta + (1 + k) q is split by angle addition into the readings' own
+    cos q, sin q (computed once for the batch, see `_stored`) and the phase theta + k q
+    (a scalar without gains): cos(q + phase) = cos q cos phase - sin q sin phase.
+    """
+    joint_slots = [
+        i for i, f in enumerate(factors) if f[0] == "rot" and len(f) > 3 and f[3] is not None
+    ]
+    trig = [
+        (jnp.cos(f[2]), jnp.sin(f[2])) if f[0] == "rot" and i not in joint_slots else None
+        for i, f in enumerate(factors)
+    ]
+    if not joint_slots:
+        return trig
+    readings = jnp.stack([factors[i][3][3] for i in joint_slots])
+    m = len(joint_slots)
+    stored = _stored(jnp.concatenate([jnp.cos(readings), jnp.sin(readings)]))
+    for a, i in enumerate(joint_slots):
+        _, rate, offset, reading = factors[i][3]
+        phase = offset if isinstance(rate, float) else offset + (rate - 1.0) * reading
+        cos_q, sin_q, cos_p, sin_p = stored[a], stored[m + a], jnp.cos(phase), jnp.sin(phase)
+        trig[i] = (cos_q * cos_p - sin_q * sin_p, sin_q * cos_p + cos_q * sin_p)
+    return trig
 
 
 def point_and_joint_jacobian(structure: RobotStructure, params, joints):
@@ -98,10 +143,11 @@ def point_and_joint_jacobian(structure: RobotStructure, params, joints):
     configurations onto constraints, where only these few derivatives are needed."""
     frame = _identity(joints.ndim - 1)
     axes = []
-    for kind, axis, value, joint in _factors(structure, params, joints, with_joints=True):
+    factors = _factors(structure, params, joints, with_joints=True)
+    for (kind, axis, value, joint), trig in zip(factors, _rotation_trig(factors)):
         if joint is not None:
-            axes.append((kind, joint, frame[2], frame[3]))
-        frame = _rotate(frame, axis, value) if kind == "rot" else _translate(frame, axis, value)
+            axes.append((kind, joint[:2], frame[2], frame[3]))
+        frame = _rotate(frame, axis, trig) if kind == "rot" else _translate(frame, axis, value)
     full = (3,) + joints.shape[1:]
     point = jnp.broadcast_to(frame[3], full)
     columns = [None] * structure.n_joints
@@ -130,8 +176,9 @@ def chain(structure: RobotStructure, params: jax.Array, joints: jax.Array) -> Fr
             f"{structure.n_params} parameters; give one value per name in parameter_names"
         )
     frame = _identity(joints.ndim - 1)
-    for kind, axis, value in _factors(structure, params, joints):
-        frame = _rotate(frame, axis, value) if kind == "rot" else _translate(frame, axis, value)
+    factors = _factors(structure, params, joints, with_joints=True)
+    for (kind, axis, value, _), trig in zip(factors, _rotation_trig(factors)):
+        frame = _rotate(frame, axis, trig) if kind == "rot" else _translate(frame, axis, value)
     full = (3,) + joints.shape[1:]
     return tuple(jnp.broadcast_to(column, full) for column in frame)
 
@@ -153,13 +200,14 @@ def terminal_xyz(structure: RobotStructure, params: jax.Array, joints: jax.Array
         )
     zero = jnp.zeros((), dtype=jnp.float64)
     p = [zero, zero, zero]
-    for kind, axis, value in reversed(_factors(structure, params, joints)):
+    factors = _factors(structure, params, joints, with_joints=True)
+    for (kind, axis, value, _), trig in reversed(list(zip(factors, _rotation_trig(factors)))):
         if kind == "trans":
             p[axis] = p[axis] + value
             continue
         # Rot(axis, a) applied to the point mixes the two other coordinates.
         i, k = {0: (1, 2), 1: (2, 0), 2: (0, 1)}[axis]
-        c, s = jnp.cos(value), jnp.sin(value)
+        c, s = trig
         p[i], p[k] = c * p[i] - s * p[k], s * p[i] + c * p[k]
     shape = joints.shape[1:]
     return tuple(jnp.broadcast_to(v, shape) for v in p)
@@ -178,11 +226,20 @@ def _check_joints(robot: Robot, joints) -> jax.Array:
     return joints
 
 
+def _entries_last(frame: Frame, columns: int):
+    """Rows of [x y z p][:, :columns] flattened on a new last axis, (*batch, 3 * columns).
+
+    One stack of per-entry arrays on the last axis: measured 2x faster on CPU than stacking
+    the (3, *batch) columns and moving the axes afterwards.
+    """
+    return jnp.stack([frame[c][i] for i in range(3) for c in range(columns)], axis=-1)
+
+
 def frame_to_arrays(frame: Frame) -> tuple[jax.Array, jax.Array]:
     """Columns (3, *batch) -> rotation (*batch, 3, 3) and position (*batch, 3)."""
-    x, y, z, p = frame
-    rotation = jnp.moveaxis(jnp.stack([x, y, z], axis=1), (0, 1), (-2, -1))
-    return rotation, jnp.moveaxis(p, 0, -1)
+    batch = frame[0].shape[1:]
+    rotation = _entries_last(frame, 3).reshape(batch + (3, 3))
+    return rotation, jnp.stack([frame[3][i] for i in range(3)], axis=-1)
 
 
 def terminal_point(robot: Robot, joints) -> jax.Array:
@@ -205,9 +262,9 @@ def tool_frame(robot: Robot, joints) -> tuple[jax.Array, jax.Array]:
 
 def dgm(robot: Robot, joints) -> jax.Array:
     """World-to-tool homogeneous transform, eq. (1): shape (..., 4, 4)."""
-    rotation, position = tool_frame(robot, joints)
-    top = jnp.concatenate([rotation, position[..., None]], axis=-1)
-    bottom = jnp.broadcast_to(
-        jnp.array([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), top.shape[:-2] + (1, 4)
-    )
-    return jnp.concatenate([top, bottom], axis=-2)
+    joints = _check_joints(robot, joints)
+    frame = chain(robot.structure, robot.params, jnp.moveaxis(joints, -1, 0))
+    batch = joints.shape[:-1]
+    top = _entries_last(frame, 4)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), batch + (4,))
+    return jnp.concatenate([top, bottom], axis=-1).reshape(batch + (4, 4))
