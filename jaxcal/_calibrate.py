@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._identifiability import Identifiability, identify_base_parameters
+from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
 from ._measurements import (
     PLANE,
     POINT,
@@ -127,6 +127,47 @@ def _solve_problem(problem: Problem, x_full: jax.Array, options: SolverOptions, 
 
     solution = SOLVERS[solver](residual_fn, x_full[kept_idx], (problem, x_full), options)
     return solution
+
+
+def _unit_column_sines(w: jax.Array):
+    """Sines of each column's angle to the span of the columns before it, and the singular
+    values, of ``w`` with its columns scaled to unit norm: |diag R| and sv(R) of its QR.
+
+    Equal to the Gram-Schmidt sines of `identify_base_parameters` while no column is dropped
+    (every sine above its tolerance), which is all the fast excitation check relies on.
+    Columns with no effect (norm <= DEFAULT_NULL_TOL x the largest) get sine 0.
+    """
+    norms = jnp.linalg.norm(w, axis=0)
+    null = norms <= DEFAULT_NULL_TOL * jnp.max(norms)
+    r = jnp.linalg.qr(w / jnp.where(null, 1.0, norms), mode="r")
+    sines = jnp.where(null, 0.0, jnp.abs(jnp.diagonal(r)))
+    return sines, jnp.linalg.svd(r, compute_uv=False)
+
+
+@partial(jax.jit, static_argnames=("kept", "solver", "check"))
+def _check_and_solve(problem: Problem, x0: jax.Array, options, kept, solver, check: bool):
+    """One compiled call: the data's excitation at the start (when ``check``), then the solve.
+
+    The excitation is the rank structure of the data's own W over the identifiable columns,
+    at the nominal robot (see `_check_excitation`).
+    """
+    excitation = None
+    if check:
+        w = jax.jacfwd(problem.residuals)(x0)[:, jnp.asarray(kept)]
+        excitation = _unit_column_sines(w)
+    return excitation, _solve_problem(problem, x0, options, kept, solver)
+
+
+@partial(jax.jit, static_argnames=("kept", "dof_used", "robust"))
+def _finish(problem: Problem, solution, x0: jax.Array, kept, dof_used: int, robust: bool):
+    """Covariance, singular values of the scaled final Jacobian, and the final residuals of
+    the unweighted-by-loss problem (the solve's own residuals when the loss is linear)."""
+    cov, sigma2 = parameter_covariance(solution, dof_used)
+    r = jnp.linalg.qr(solution.jacobian / solution.scale, mode="r")
+    singular = jnp.linalg.svd(r, compute_uv=False)
+    x_final = x0.at[jnp.asarray(kept)].set(solution.x)
+    final = problem.residuals(x_final) if robust else solution.residuals
+    return cov, sigma2, singular, x_final, final
 
 
 @dataclasses.dataclass(frozen=True)
@@ -264,7 +305,15 @@ def data_excitation(problem: Problem, x: jax.Array, kept) -> Identifiability:
     return identify_base_parameters(w, tuple(names), rank_tol=WEAK_SINE)
 
 
-def _check_excitation(problem: Problem, x0, kept) -> dict:
+def _check_excitation(problem: Problem, x0, kept, fast=None) -> dict:
+    """Refuse weak data (see WEAK_SINE); ``fast``: (sines, singular values) from the compiled
+    QR of the data's W, trusted when every sine passes; otherwise, and without it, the full
+    Gram-Schmidt analysis decides and names the weak parameters."""
+    if fast is not None:
+        sines, singular = (np.asarray(a) for a in fast)
+        condition = float(singular[0] / singular[-1]) if singular[-1] > 0 else float("inf")
+        if np.all(sines > WEAK_SINE) and condition <= WEAK_CONDITION:
+            return {"condition_number": condition, "smallest_sine": float(np.min(sines))}
     excitation = data_excitation(problem, x0, kept)
     weak = list(excitation.non_identifiable)
     if weak or not excitation.condition_number <= WEAK_CONDITION:
@@ -357,9 +406,10 @@ def calibrate(
             f"give at least {need} configurations (many more for a useful calibration)"
         )
     x0 = problem.initial_vector(robot)
-    excitation = None if allow_weak_data else _check_excitation(problem, x0, kept)
     options = options or SolverOptions()
-    solution = _solve_problem(problem, x0, options, kept, solver)
+    fast, solution = _check_and_solve(problem, x0, options, kept, solver, not allow_weak_data)
+    # Refuse weak data before anything else is read back (the solve runs meanwhile).
+    excitation = None if allow_weak_data else _check_excitation(problem, x0, kept, fast)
     cost_initial = float(solution.cost_initial)
     iterations = int(solution.iterations)
     robust_weights = None
@@ -389,18 +439,16 @@ def calibrate(
             )
             solution = _solve_problem(problem_solved, x_now, options, kept, solver)
             iterations += int(solution.iterations)
-    x_final = np.asarray(x0).copy()
-    x_final[list(kept)] = np.asarray(solution.x)
-    cov, sigma2 = parameter_covariance(solution, problem_solved.dof_used)
-    std_values = np.sqrt(np.maximum(np.diagonal(np.asarray(cov)), 0.0))
+    finished = _finish(
+        problem, solution, x0, kept, problem_solved.dof_used, robust_weights is not None
+    )
+    cov, sigma2, singular, x_final, final_residuals = jax.device_get(finished)
+    status_code = int(solution.status)
+    std_values = np.sqrt(np.maximum(np.diagonal(cov), 0.0))
     kept_names = [names[i] for i in kept]
     std = {n: float(s) for n, s in zip(kept_names, std_values, strict=True)}
-    scaled = np.asarray(solution.jacobian) / np.asarray(solution.scale)
-    singular = np.linalg.svd(scaled, compute_uv=False)
     condition = float(singular[0] / singular[-1]) if singular[-1] > 0 else float("inf")
-    status_code = int(solution.status)
-    _, robot_params = problem.split(jnp.asarray(x_final))
-    final_residuals = np.asarray(residuals_of(problem, x_final))
+    robot_params = x_final[problem.n_unknowns :]
     downweighted = []
     if robust_weights is not None:
         for t_index, w in enumerate(robust_weights):
@@ -412,7 +460,7 @@ def calibrate(
         robot=robot.with_params(robot_params),
         nominal=robot,
         problem=problem,
-        x=x_final,
+        x=np.array(x_final),
         x_initial=np.asarray(x0),
         identifiability=identifiability,
         status=STATUS_NAMES[status_code],

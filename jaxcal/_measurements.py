@@ -310,7 +310,8 @@ class Problem:
         """``[initial method unknowns, robot parameters]``."""
         unknowns = [term.initial_unknowns() for term in self.terms]
         head = np.concatenate(unknowns) if unknowns else np.zeros(0)
-        return jnp.concatenate([jnp.asarray(head), robot.params])
+        # Assembled in NumPy: one transfer instead of two eager device operations.
+        return jnp.asarray(np.concatenate([head, np.asarray(robot.params)]))
 
     def split(self, x: jax.Array) -> tuple[list[jax.Array], jax.Array]:
         """Per-term unknowns and the robot parameters of a stacked unknown vector."""
