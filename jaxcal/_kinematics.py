@@ -144,7 +144,7 @@ def point_and_joint_jacobian(structure: RobotStructure, params, joints):
     frame = _identity(joints.ndim - 1)
     axes = []
     factors = _factors(structure, params, joints, with_joints=True)
-    for (kind, axis, value, joint), trig in zip(factors, _rotation_trig(factors)):
+    for (kind, axis, value, joint), trig in zip(factors, _rotation_trig(factors), strict=True):
         if joint is not None:
             axes.append((kind, joint[:2], frame[2], frame[3]))
         frame = _rotate(frame, axis, trig) if kind == "rot" else _translate(frame, axis, value)
@@ -177,7 +177,7 @@ def chain(structure: RobotStructure, params: jax.Array, joints: jax.Array) -> Fr
         )
     frame = _identity(joints.ndim - 1)
     factors = _factors(structure, params, joints, with_joints=True)
-    for (kind, axis, value, _), trig in zip(factors, _rotation_trig(factors)):
+    for (kind, axis, value, _), trig in zip(factors, _rotation_trig(factors), strict=True):
         frame = _rotate(frame, axis, trig) if kind == "rot" else _translate(frame, axis, value)
     full = (3,) + joints.shape[1:]
     return tuple(jnp.broadcast_to(column, full) for column in frame)
@@ -201,7 +201,9 @@ def terminal_xyz(structure: RobotStructure, params: jax.Array, joints: jax.Array
     zero = jnp.zeros((), dtype=jnp.float64)
     p = [zero, zero, zero]
     factors = _factors(structure, params, joints, with_joints=True)
-    for (kind, axis, value, _), trig in reversed(list(zip(factors, _rotation_trig(factors)))):
+    for (kind, axis, value, _), trig in reversed(
+        list(zip(factors, _rotation_trig(factors), strict=True))
+    ):
         if kind == "trans":
             p[axis] = p[axis] + value
             continue
