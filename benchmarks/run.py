@@ -57,9 +57,10 @@ sys.path.insert(0, str(HERE))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy_baseline as nb  # noqa: E402
+import peers  # noqa: E402
 
 import jaxcal  # noqa: E402
-from jaxcal import _sampling, _simulate  # noqa: E402
+from jaxcal import _sampling, _simulate, _sweep  # noqa: E402
 from jaxcal._calibrate import _solve_problem, plane_start_from_points  # noqa: E402
 
 METHODS = ("position", "pose", "plane-known", "plane-unknown", "point")
@@ -556,6 +557,15 @@ def bench_sweep(name, robot, n_trials, n_configs, chunk, n_sequential, n_numpy, 
 
         return jax.vmap(one)(xs, probs)
 
+    @jax.jit
+    def solve_mapped(xs, probs, options):
+        def one(args):
+            x, prob = args
+            sol = jaxcal.levenberg_marquardt(residual_fn, x[kept_idx], (prob, x), options)
+            return sol.x, sol.status, sol.iterations, sol.cost
+
+        return jax.lax.map(one, (xs, probs))
+
     chunks = []
     for start in range(0, n_trials, chunk):
         stop = min(start + chunk, n_trials)
@@ -576,6 +586,24 @@ def bench_sweep(name, robot, n_trials, n_configs, chunk, n_sequential, n_numpy, 
     status = np.concatenate([np.asarray(o[1])[: c[2]] for o, c in zip(outs, chunks, strict=True)])
     iters = np.concatenate([np.asarray(o[2])[: c[2]] for o, c in zip(outs, chunks, strict=True)])
     converged = float(np.mean(status == 1))
+
+    # The same chunks with lax.map: one compiled loop over the trials, each trial's solve
+    # stopping on its own (vmap runs every trial for as many iterations as the slowest).
+    mapped = []
+
+    def run_mapped():
+        mapped[:] = block([solve_mapped(xs, probs, options) for xs, probs, _ in chunks])
+
+    t0 = time.perf_counter()
+    block(solve_mapped(chunks[0][0], chunks[0][1], options))
+    first_mapped = time.perf_counter() - t0
+    _, seconds_mapped, reps_mapped = measure(
+        run_mapped, warmup=False, min_repeats=3, min_seconds=0.0
+    )
+    agree = max(
+        float(np.max(np.abs(np.asarray(a[0]) - np.asarray(b[0]))))
+        for a, b in zip(outs, mapped, strict=True)
+    )
 
     # The same solves one after the other (the path jaxcal.calibrate takes), and NumPy GN.
     seq_times = []
@@ -616,6 +644,134 @@ def bench_sweep(name, robot, n_trials, n_configs, chunk, n_sequential, n_numpy, 
         notes=f"{n_trials / seconds:.4g} trials/s; {100 * converged:.0f}% converged, "
         f"median {np.median(iters):.0f} it (max {iters.max()})",
     )  # fmt: skip
+    add(
+        "sweep", name, "plane-unknown", n_configs, seconds_mapped,
+        first_mapped - seconds_mapped / len(chunks), detail=f"lax.map LM, chunk {chunk}",
+        n_trials=n_trials, chunk=chunk, repeats=reps_mapped,
+        trials_per_second=n_trials / seconds_mapped,
+        speedup_vs_numpy=np_per_trial * n_trials / seconds_mapped,
+        notes=f"{n_trials / seconds_mapped:.4g} trials/s; max |x_map - x_vmap| = {agree:.1e}",
+    )  # fmt: skip
+
+
+def bench_sweep_trials(name, n_trials, n_configs, chunk, modes=("map", "vmap")):
+    """Whole Monte Carlo trials as `jaxcal sweep` runs them (real-robot draw, data generation
+    on the plane, the noisy solve and its noise-free twin, held-out scoring), method 2 LM,
+    through `_sweep.run_chunk` with each batching mode; trials/s over ``n_trials``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.toml"
+        path.write_text(
+            f'robot = "{ROOT / "configs" / "puma560.toml"}"\nmethods = ["plane-unknown"]\n'
+            f'solvers = ["lm"]\nerror_levels = [0.001]\nnoise = [[1e-5, 1e-5]]\n'
+            f'n_configs = [{n_configs}]\nplanes = ["0.3,0.2,-1.5"]\ntrials = {n_trials}\n'
+            f"chunk = {chunk}\nseed = 0\n"
+        )
+        study = _sweep.load_study(path)
+    cell = study.cells()[0]
+    setup, regroup, planes_rows, _ = _sweep._method_setup(
+        study, cell.method, cell.solver, n_configs
+    )
+    options = jaxcal.SolverOptions(max_iterations=study.max_iterations)
+    mesh = _sweep.device_mesh()
+    default = _sweep.batching(mesh)
+    outs = {}
+    for mode in modes:
+        starts = range(0, n_trials, chunk)
+
+        def run_all(mode=mode, starts=starts):
+            outs[mode] = [
+                _sweep.run_chunk(
+                    setup, study.robot, planes_rows, regroup,
+                    _sweep.trial_keys(0, 0, start, min(chunk, n_trials - start)),
+                    cell, options, mesh, mode=mode,
+                )
+                for start in starts
+            ]  # fmt: skip
+
+        first, seconds, reps = measure(run_all, min_repeats=1, min_seconds=0.0)
+        merged = {k: np.concatenate([o[k] for o in outs[mode]]) for k in outs[mode][0]}
+        outs[mode] = merged
+        converged = float(np.mean(merged["status"] == 1))
+        add(
+            "sweep", name, "plane-unknown", n_configs, seconds, first - seconds,
+            detail=f"whole trials, {mode}", n_trials=n_trials, chunk=chunk, repeats=reps,
+            trials_per_second=n_trials / seconds, batching=mode, default=mode == default,
+            converged_fraction=converged,
+            notes=f"{n_trials / seconds:.4g} trials/s (data, noisy + noise-free solves, "
+            f"scoring); {100 * converged:.0f}% converged"
+            + ("; jaxcal sweep's default here" if mode == default else ""),
+        )  # fmt: skip
+    if len(outs) == 2:
+        gap = float(np.max(np.abs(outs["map"]["final_rms"] - outs["vmap"]["final_rms"])))
+        print(f"  map vs vmap: max |final rms difference| = {gap:.1e} m")
+
+
+def bench_peers(name, robot, sizes, rng):
+    """pybotics (optional, see peers.py) on the same PUMA 560 data as jaxcal: its forward
+    kinematics one configuration at a time, and its scipy least-squares calibration from
+    position data; jaxcal.calibrate (LM) timed on exactly those data."""
+    if not peers.available():
+        add(
+            "peer_calibrate", name, "position", None, None, detail="pybotics", skipped=True,
+            notes=f"pybotics not installed; {peers.INSTALL_HINT}",
+        )  # fmt: skip
+        return
+    index = robot.structure.index
+    values = {n: float(robot.params[index[n]]) for n in robot.structure.parameter_names}
+    n_joints = robot.n_joints
+    # pybotics has no beta: the "real" robot keeps its nominal betas (zero deviation).
+    real = _simulate.perturb(robot, ERRORS, rng)
+    params = np.asarray(real.params).copy()
+    for pname in robot.structure.parameter_names:
+        if pname.startswith("beta"):
+            params[index[pname]] = values[pname]
+    real = real.with_params(params)
+
+    joints = _sampling.random_joints(robot, 1000, rng)
+    seconds, points = peers.dgm_seconds(values, n_joints, joints)
+    jit_point = jax.jit(lambda p, q: jaxcal.terminal_point(jaxcal.Robot(robot.structure, p), q))
+    err = float(np.max(np.abs(points - np.asarray(jit_point(robot.params, jnp.asarray(joints))))))
+    jit_dgm = jax.jit(lambda p, q: jaxcal.dgm(jaxcal.Robot(robot.structure, p), q))
+    _, ours, _ = measure(lambda: jit_dgm(robot.params, jnp.asarray(joints)))
+    add(
+        "peer_dgm", name, "transform", len(joints), seconds, detail="pybotics fk, per call",
+        speedup_vs_peer=None,
+        notes=f"max |P_peer - P_jaxcal| = {err:.1e} m; jaxcal.dgm on the same configurations "
+        f"{ours / len(joints) * 1e6:.3g} us/config ({seconds / ours:.0f}x faster)",
+    )  # fmt: skip
+
+    probe = simulate(real, robot, "position", 100, rng, None)
+    problem = jaxcal.Problem(robot.structure, (jax_term(robot, probe),))
+    ident = jaxcal.structural_identifiability(robot, problem)
+    for n in sizes:
+        d = simulate(real, robot, "position", n, rng, None)
+        peer = peers.calibrate(values, n_joints, ident.identifiable, d.joints, d.targets)
+        peer_row = add(
+            "peer_calibrate", name, "position", n, peer["seconds"],
+            detail="pybotics + scipy lsq", repeats=1, rms_after=peer["rms"],
+            n_unknowns=peer["n_unknowns"], nfev=peer["nfev"],
+            evaluations=peer["evaluations"],
+            notes=f"{'converged' if peer['success'] else 'NOT converged'}, "
+            f"{peer['evaluations']} residual evaluations (FD Jacobian included), position "
+            f"rms {peer['rms']:.2g} m, {peer['n_unknowns']} unknowns",
+        )  # fmt: skip
+        term = jax_term(robot, d)
+        out = {}
+
+        def run(term=term, out=out):
+            out["result"] = jaxcal.calibrate(robot, term, identifiability=ident)
+
+        first, ours, reps = measure(run, min_repeats=3, min_seconds=0.5)
+        result = out["result"]
+        add(
+            "calibrate", name, "position", n, ours, first - ours, repeats=reps,
+            detail="lm, peer's data", solver="lm", status=result.status,
+            iterations=result.iterations, rms_after=result.rms_after,
+            speedup_vs_peer=peer_row["seconds"] / ours,
+            notes=f"{result.status}, {result.iterations} it, residual rms "
+            f"{result.rms_after:.2g} m, {ident.rank} unknowns; "
+            f"{peer_row['seconds'] / ours:.0f}x faster than pybotics",
+        )  # fmt: skip
 
 
 def bench_memory(pool: Data, n_total, chunk, method):
@@ -823,8 +979,14 @@ def main(argv=None) -> int:
     )
     parser.add_argument(
         "--sections",
-        default="dgm,observation,identifiable,calibrate,sweep,memory,axes",
+        default="dgm,observation,identifiable,calibrate,peers,sweep,memory,axes",
         help="comma-separated subset to run (default: all)",
+    )
+    parser.add_argument(
+        "--peer-sizes",
+        default="100",
+        help="N for the peer-library calibration, comma-separated (default 100; 1000 takes "
+        "minutes)",
     )
     parser.add_argument("--child-chunked", nargs=4, help=argparse.SUPPRESS)
     parser.add_argument("--child-axes", help=argparse.SUPPRESS)
@@ -916,12 +1078,22 @@ def main(argv=None) -> int:
             idents[method] = jaxcal.structural_identifiability(puma, problem)
         bench_calibrate("puma560", puma, real, plane, idents, combos, numpy_combos, rng)
 
+    if "peers" in sections:
+        section("peer library (optional): pybotics on the same PUMA 560 position data", "peers")
+        # pybotics needs ~20 s at N=100 (see peers.py): the quick run times its DGM only.
+        sizes = () if quick else tuple(int(n) for n in args.peer_sizes.split(",") if n)
+        bench_peers("puma560", puma, sizes, rng)
+
     if "sweep" in sections:
         section("sweep: many calibrations at once (vmap of jaxcal.levenberg_marquardt)", "sweep")
         if quick:
             bench_sweep("puma560", puma, 64, 100, 32, 10, 2, rng)
+            bench_sweep_trials(
+                "puma560", 64, 100, 32, modes=(_sweep.batching(_sweep.device_mesh()),)
+            )
         else:
             bench_sweep("puma560", puma, 1000, 100, 250, 30, 5, rng)
+            bench_sweep_trials("puma560", 1000, 100, 250)
 
     if "memory" in sections:
         section(

@@ -394,8 +394,10 @@ def _trial(
     low,
     high,
     options,
+    sequential: bool = False,
 ):
-    """One Monte Carlo trial (pure; vmapped over keys). Returns a dict of scalars/vectors."""
+    """One Monte Carlo trial (pure; vmapped over keys). Returns a dict of scalars/vectors.
+    ``sequential``: solve the noisy/clean pair one after the other (see `batching`)."""
     method = setup.method
     n = setup.n_configs
     keys = jax.random.split(key, 8)
@@ -512,7 +514,7 @@ def _trial(
     pair = jax.tree.map(
         lambda a, b: jnp.stack([a, b]), (problem, x_full0), problem_for(clean_q, clean_targets)
     )
-    both = jax.vmap(solve)(*pair)
+    both = jax.lax.map(lambda a: solve(*a), pair) if sequential else jax.vmap(solve)(*pair)
     solution = jax.tree.map(lambda a: a[0], both)
     reference = both.x[1]
     x_est = x_full0.at[kept].set(solution.x)
@@ -626,12 +628,22 @@ def _method_setup(study: Study, method: str, solver: str, n_configs: int):
     return setup, regroup, planes_rows, ident
 
 
+def batching(mesh: Mesh) -> str:
+    """How the trials of a chunk are batched: "map" (one compiled loop over the trials, each
+    solve stopping at its own iteration count) on a single CPU device, where vmap only adds
+    work (every trial iterates as long as the slowest; measured in benchmarks/run.py: 1.7x
+    fewer trials/s); "vmap" elsewhere, where batching feeds an accelerator or the devices of
+    the mesh. Results agree to the solver's tolerance either way."""
+    single_cpu = mesh.devices.size == 1 and mesh.devices.flat[0].platform == "cpu"
+    return "map" if single_cpu else "vmap"
+
+
 def device_mesh() -> Mesh:
     """A one-axis mesh over every device: trials are split across it."""
     return Mesh(np.array(jax.devices()), ("trials",))
 
 
-@partial(jax.jit, static_argnums=(0, 1))
+@partial(jax.jit, static_argnums=(0, 1), static_argnames=("mode",))
 def _run_chunk(
     setup,
     structure,
@@ -645,16 +657,22 @@ def _run_chunk(
     low,
     high,
     options,
+    mode="vmap",
 ):
     trial = partial(_trial, setup, structure, nominal, planes_rows, regroup)
-    return jax.vmap(trial, in_axes=(0,) + (None,) * 6)(
-        keys, level, sensor, joint_noise, low, high, options
-    )
+    settings = (level, sensor, joint_noise, low, high, options)
+    if mode == "map":
+        return jax.lax.map(lambda key: trial(key, *settings, sequential=True), keys)
+    return jax.vmap(trial, in_axes=(0,) + (None,) * 6)(keys, *settings)
 
 
-def run_chunk(setup, robot: Robot, planes_rows, regroup, keys, cell: Cell, options, mesh=None):
-    """Run one chunk of trials (keys (T, ...)) of a cell, sharded over the mesh's devices."""
+def run_chunk(
+    setup, robot: Robot, planes_rows, regroup, keys, cell: Cell, options, mesh=None, mode=None
+):
+    """Run one chunk of trials (keys (T, ...)) of a cell, sharded over the mesh's devices;
+    ``mode``: "map" or "vmap" (default: `batching`)."""
     mesh = mesh or device_mesh()
+    mode = mode or batching(mesh)
     n_devices = mesh.devices.size
     count = keys.shape[0]
     padded = -(-count // n_devices) * n_devices
@@ -677,6 +695,7 @@ def run_chunk(setup, robot: Robot, planes_rows, regroup, keys, cell: Cell, optio
         low,
         high,
         options,
+        mode=mode,
     )
     if jax.process_count() > 1:  # trials sharded across hosts: gather every host's share
         from jax.experimental import multihost_utils
