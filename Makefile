@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench bench-quick lint clean
+.PHONY: setup demo test bench bench-quick bench-peers lint clean
 
 setup: $(STAMP)
 
@@ -25,6 +25,12 @@ bench: setup
 
 bench-quick: setup
 	$(BIN)/python benchmarks/run.py --quick
+
+# Optional: the peer library (pybotics) next to jaxcal, and its rows at N = 100 and 1,000
+# (several minutes). --no-deps: pybotics pins numpy < 2, which jax cannot use; it runs on 2.
+bench-peers: setup
+	$(BIN)/python -m pip install --quiet --no-deps pybotics attrs
+	$(BIN)/python benchmarks/run.py --sections peers --peer-sizes 100,1000
 
 lint: setup
 	$(BIN)/ruff check .

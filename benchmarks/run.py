@@ -493,8 +493,8 @@ def bench_calibrate(name, robot, real, plane, idents, combos, numpy_combos, rng)
             speedup_vs_numpy=base["seconds"] / seconds if base else None,
             notes=f"{result.status}, {result.iterations} it, rms {result.rms_after:.2g}",
         )  # fmt: skip
-        # The jitted solve alone (no covariance, SVD or report). It is already compiled by
-        # the calls above; its compile time is taken apart with .lower().compile().
+        # The jitted solve alone (no excitation check, covariance, SVD or report); its compile
+        # time is taken apart with .lower().compile().
         problem = jaxcal.Problem(robot.structure, (term,))
         x0 = problem.initial_vector(robot)
         kept = tuple(int(i) for i in np.flatnonzero(ident.kept_mask))
@@ -510,7 +510,7 @@ def bench_calibrate(name, robot, real, plane, idents, combos, numpy_combos, rng)
             lambda problem=problem, x0=x0, opts=options, kept=kept, solver=solver: _solve_problem(
                 problem, x0, opts, kept, solver
             ),
-            warmup=compile_seconds is not None,  # else compiled by the calibrate calls above
+            warmup=True,  # jaxcal.calibrate compiles its own program, not this one
             min_repeats=3,
             min_seconds=0.5,
         )

@@ -72,7 +72,10 @@ class Term:
         weight: per-configuration weights (n_configs,) multiplying that configuration's
             residual rows (a method weight, times robust-loss weights when those are used).
     Static fields: ``method``, ``n_labels``, ``label_ids`` (the user's plane or point ids),
-    ``charts`` (one entry of PLANE_CHARTS per plane).
+    ``charts`` (one entry of PLANE_CHARTS per plane), ``group_size``: for point data whose
+    groups are contiguous and equally sized (labels 0,0,..,1,1,..), the configurations per
+    point, else 0 (then the group means are taken by segment sums, which are 2-3x slower
+    under `jacfwd` on CPU than the reshape this allows).
     """
 
     method: str
@@ -84,16 +87,24 @@ class Term:
     n_labels: int = 1
     label_ids: tuple[int, ...] = (0,)
     charts: tuple[str, ...] = ()
+    group_size: int = 0
 
     def tree_flatten(self):
         leaves = (self.joints, self.targets, self.labels, self.planes, self.weight)
-        static = (self.method, self.n_labels, self.label_ids, self.charts)
+        static = (self.method, self.n_labels, self.label_ids, self.charts, self.group_size)
         return leaves, static
 
     @classmethod
     def tree_unflatten(cls, static, leaves):
-        method, n_labels, label_ids, charts = static
-        return cls(method, *leaves, n_labels=n_labels, label_ids=label_ids, charts=charts)
+        method, n_labels, label_ids, charts, group_size = static
+        return cls(
+            method,
+            *leaves,
+            n_labels=n_labels,
+            label_ids=label_ids,
+            charts=charts,
+            group_size=group_size,
+        )
 
     @property
     def n_configs(self) -> int:
@@ -257,6 +268,16 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
             on_p = n[0] * px + n[1] * py + n[2] * pz - d
             distance = on_p if term.n_labels == 1 else jnp.where(term.labels == p, on_p, distance)
         return jnp.broadcast_to(distance, px.shape)[:, None]
+    if term.method == POINT and term.group_size:
+        # Contiguous equal groups: each group's mean by a reshape, coordinate by coordinate
+        # (no gathers or scatters under jacfwd).
+        coords = jax.lax.optimization_barrier(_positions(structure, params, term.joints))
+        shape = (term.n_labels, term.group_size)
+        centred = []
+        for c in coords:
+            grouped = c.reshape(shape)
+            centred.append((grouped - jnp.mean(grouped, axis=1, keepdims=True)).reshape(-1))
+        return jnp.stack(centred, axis=-1)
     if term.method == POINT:
         px, py, pz = _positions(structure, params, term.joints)
         points = jnp.stack([px, py, pz], axis=-1)
@@ -457,6 +478,8 @@ def point_term(robot: Robot, joints, point_ids, weight: float = 1.0) -> Term:
             f"point data: point id {lonely[0]} has a single configuration; each point needs "
             "at least two configurations reaching it"
         )
+    size = joints.shape[0] // len(label_ids)
+    contiguous = np.array_equal(labels, np.repeat(np.arange(len(label_ids)), size))
     return Term(
         POINT,
         joints,
@@ -466,6 +489,7 @@ def point_term(robot: Robot, joints, point_ids, weight: float = 1.0) -> Term:
         _weights(weight, joints.shape[0]),
         n_labels=len(label_ids),
         label_ids=label_ids,
+        group_size=size if contiguous else 0,
     )
 
 

@@ -1,8 +1,10 @@
-"""Monte Carlo calibration studies (`jaxcal sweep`): batched, vmapped, sharded over devices.
+"""Monte Carlo calibration studies (`jaxcal sweep`): batched, sharded over devices.
 
 A study is a grid of cells (method x solver x error level x noise x number of configurations);
 each cell runs ``trials`` independent calibrations. One trial, written once as a pure function
-of a PRNG key and traced cell settings, and vmapped over the trials of a chunk:
+of a PRNG key and traced cell settings, and batched over the trials of a chunk in one compiled
+call (`lax.map` on a single CPU device, `vmap` on accelerators and device meshes; see
+`batching`):
 
 1. draw a real robot: nominal + N(0, level^2) on every parameter (level in m and rad);
 2. take its data as in `jaxcal simulate`, with the real robot's own DGM: random configurations
@@ -489,6 +491,8 @@ def _trial(
             n_labels=n_labels,
             label_ids=tuple(setup.plane_ids) if term_method == PLANE else tuple(range(n_labels)),
             charts=charts,
+            # point groups are drawn contiguous and equal (see _meet_points)
+            group_size=setup.group_size if term_method == POINT else 0,
         )
         problem = Problem(structure, (term,))
         return problem, jnp.concatenate([unknowns0, nominal])

@@ -5,6 +5,7 @@ or identified plane, held-out groups must meet, and the symmetries each method c
 built explicitly (rigid motions and scales of the world) and shown to leave residuals unchanged.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -263,3 +264,31 @@ def test_point_method_cannot_see_rigid_motions_or_scale(puma):
     assert np.abs(terminal_points(moved, joints) - terminal_points(puma, joints)).max() > 1e-3
     # 6 rigid motions + 1 scale beyond the classical 4.
     assert len(jaxcal.structural_identifiability(puma, problem).non_identifiable) == 4 + 7
+
+
+def test_point_residual_of_contiguous_groups_by_reshape_equals_segment_sums(puma):
+    """Contiguous equal groups take the reshape path; its residuals and W equal those of the
+    general segment-sum path, and the residuals equal the oracle's points minus group means."""
+    rng = np.random.default_rng(31)
+    n_groups, size = 7, 4
+    joints = rng.uniform(-1.5, 1.5, (n_groups * size, 6))
+    ids = np.repeat(np.arange(10, 10 + n_groups), size)  # any ids, in contiguous blocks
+    fast = jaxcal.point_term(puma, joints, ids)
+    assert fast.group_size == size
+    general = dataclasses.replace(fast, group_size=0)
+    shuffled = jaxcal.point_term(puma, joints, rng.permutation(ids))
+    assert shuffled.group_size == 0
+    results = []
+    for term in (fast, general):
+        problem = jaxcal.Problem(puma.structure, (term,))
+        x = problem.initial_vector(puma)
+        results.append(
+            (np.asarray(problem.residuals(x)), np.asarray(jaxcal.observation_matrix(problem, x)))
+        )
+    (r_fast, w_fast), (r_general, w_general) = results
+    np.testing.assert_allclose(r_fast, r_general, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(w_fast, w_general, rtol=0, atol=1e-14)
+    points = numpy_oracle.dgm(puma.as_dict(), puma.structure.joint_types, joints)[:, :3, 3]
+    grouped = points.reshape(n_groups, size, 3)
+    expected = (grouped - grouped.mean(axis=1, keepdims=True)).reshape(-1)
+    np.testing.assert_allclose(r_fast, expected, rtol=0, atol=1e-13)
