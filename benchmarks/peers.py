@@ -107,9 +107,11 @@ def masks(identifiable: tuple[str, ...], values: dict[str, float], n_joints: int
     return chain, tool, world
 
 
-def calibrate(values, n_joints, identifiable, joints, targets):
-    """pybotics' least-squares calibration from position data; returns a dict with seconds,
-    rms (position error, metres), n_unknowns, nfev, success."""
+def calibrate(values, n_joints, identifiable, joints, targets, method="trf"):
+    """pybotics' least-squares calibration from position data, with scipy's ``method``
+    ("trf", its default, or "lm", MINPACK's Levenberg-Marquardt); returns a dict with
+    seconds, rms (per coordinate of the position error, metres), n_unknowns, evaluations
+    (finite-difference ones included), success."""
     optimize, _, handler_class, optimize_accuracy, _, _ = _pybotics()
     robot = peer_robot(values, n_joints)
     chain, tool, world = masks(identifiable, values, n_joints)
@@ -126,7 +128,7 @@ def calibrate(values, n_joints, identifiable, joints, targets):
 
     start = time.perf_counter()
     result = optimize.least_squares(
-        residual, x0, args=(handler, qs, positions), max_nfev=MAX_EVALUATIONS
+        residual, x0, args=(handler, qs, positions), max_nfev=MAX_EVALUATIONS, method=method
     )
     seconds = time.perf_counter() - start
     handler.apply_optimization_vector(result.x)

@@ -745,16 +745,33 @@ def bench_peers(name, robot, sizes, rng):
     ident = jaxcal.structural_identifiability(robot, problem)
     for n in sizes:
         d = simulate(real, robot, "position", n, rng, None)
-        peer = peers.calibrate(values, n_joints, ident.identifiable, d.joints, d.targets)
-        peer_row = add(
-            "peer_calibrate", name, "position", n, peer["seconds"],
-            detail="pybotics + scipy lsq", repeats=1, rms_after=peer["rms"],
-            n_unknowns=peer["n_unknowns"], nfev=peer["nfev"],
-            evaluations=peer["evaluations"],
-            notes=f"{'converged' if peer['success'] else 'NOT converged'}, "
-            f"{peer['evaluations']} residual evaluations (FD Jacobian included), position "
-            f"rms {peer['rms']:.2g} m, {peer['n_unknowns']} unknowns",
-        )  # fmt: skip
+        peer_rows = []
+        # scipy's default 'trf' is what a least_squares call gets; MINPACK's 'lm' is the
+        # peer's fastest setting here (both timed; the comparison uses the faster).
+        for method in ("lm", "trf"):
+            peer = peers.calibrate(
+                values, n_joints, ident.identifiable, d.joints, d.targets, method=method
+            )
+            peer_rows.append(
+                add(
+                    "peer_calibrate",
+                    name,
+                    "position",
+                    n,
+                    peer["seconds"],
+                    detail=f"pybotics, scipy {method}",
+                    repeats=1,
+                    rms_after=peer["rms"],
+                    n_unknowns=peer["n_unknowns"],
+                    evaluations=peer["evaluations"],
+                    peer_method=method,
+                    converged=peer["success"],
+                    notes=f"{'converged' if peer['success'] else 'NOT converged'}, "
+                    f"{peer['evaluations']} residual evaluations (FD Jacobian included), "
+                    f"position rms {peer['rms']:.2g} m, {peer['n_unknowns']} unknowns",
+                )  # fmt: skip
+            )
+        best = min(peer_rows, key=lambda r: r["seconds"])
         term = jax_term(robot, d)
         out = {}
 
@@ -767,10 +784,10 @@ def bench_peers(name, robot, sizes, rng):
             "calibrate", name, "position", n, ours, first - ours, repeats=reps,
             detail="lm, peer's data", solver="lm", status=result.status,
             iterations=result.iterations, rms_after=result.rms_after,
-            speedup_vs_peer=peer_row["seconds"] / ours,
+            speedup_vs_peer=best["seconds"] / ours,
             notes=f"{result.status}, {result.iterations} it, residual rms "
             f"{result.rms_after:.2g} m, {ident.rank} unknowns; "
-            f"{peer_row['seconds'] / ours:.0f}x faster than pybotics",
+            f"{best['seconds'] / ours:.0f}x faster than pybotics ({best['detail']})",
         )  # fmt: skip
 
 
