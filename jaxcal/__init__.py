@@ -22,9 +22,11 @@ def _set_runtime_defaults() -> None:
     * XLA's CPU fusion emitters duplicate the long elementwise chains of the DGM across
       fusions: with them off, the vmapped sweeps run ~25x faster, the plane observation
       matrix ~1.5x, and a 12-axis chain compiles in ~1 s instead of minutes.
-    * One OpenBLAS thread: XLA's LAPACK calls (the solvers' QR) and NumPy share OpenBLAS,
-      whose threads otherwise fight over the cores (measured: calibrate 2 s -> 40 ms on 2
-      cores). Only effective if NumPy is not loaded yet.
+    * One OpenBLAS thread: XLA's LAPACK calls (the solvers' QR, through SciPy's OpenBLAS)
+      and NumPy use OpenBLAS, whose threads otherwise fight over the cores (measured:
+      calibrate 2 s -> 40 ms on 2 cores; SciPy imported before jaxcal: the solve 2-3x
+      slower). Only effective for an OpenBLAS not loaded yet, so import jaxcal before SciPy
+      or set OPENBLAS_NUM_THREADS yourself.
     """
     flags = _os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_use_fusion_emitters" not in flags:

@@ -114,13 +114,16 @@ def _damped_step(jacobian, residuals, scale, damping):
     n = scaled.shape[1]
     stacked = jnp.concatenate([scaled, jnp.sqrt(damping) * jnp.eye(n, dtype=scaled.dtype)])
     rhs = jnp.concatenate([-residuals, jnp.zeros(n, dtype=residuals.dtype)])
-    q, r = jnp.linalg.qr(stacked)
+    # The right-hand side rides along as one more column: the triangular factor of [A | b]
+    # holds R and Q^T b, so Q is never formed (a few % off an iteration, measured).
+    factor = jnp.linalg.qr(jnp.concatenate([stacked, rhs[:, None]], axis=1), mode="r")
+    r, qt_rhs = factor[:n, :n], factor[:n, n]
     # A tiny diagonal floor keeps a rank-deficient Gauss-Newton system finite; a solve with
     # identifiable columns never reaches it.
     diag = jnp.diagonal(r)
     tiny = jnp.finfo(r.dtype).eps * jnp.max(jnp.abs(diag))
     r = r + jnp.diag(jnp.where(jnp.abs(diag) < tiny, tiny, 0.0))
-    step_scaled = jax.scipy.linalg.solve_triangular(r, q.T @ rhs, lower=False)
+    step_scaled = jax.scipy.linalg.solve_triangular(r, qt_rhs, lower=False)
     return step_scaled / scale, step_scaled
 
 
