@@ -573,15 +573,20 @@ def bench_sweep(name, robot, n_trials, n_configs, chunk, n_sequential, n_numpy, 
         probs = jax.tree.map(lambda *leaves: jnp.stack(leaves), *[problems[i] for i in idx])
         chunks.append((jnp.asarray(np.stack([x_full[i] for i in idx])), probs, stop - start))
 
-    outs = []
+    def timed(solver_fn):
+        """(outputs, first-call seconds, median seconds over all chunks, repeats)."""
+        outputs = []
 
-    def run_all():
-        outs[:] = block([solve_batch(xs, probs, options) for xs, probs, _ in chunks])
+        def run_all():
+            outputs[:] = block([solver_fn(xs, probs, options) for xs, probs, _ in chunks])
 
-    t0 = time.perf_counter()
-    block(solve_batch(chunks[0][0], chunks[0][1], options))
-    first = time.perf_counter() - t0
-    _, seconds, reps = measure(run_all, warmup=False, min_repeats=3, min_seconds=0.0)
+        t0 = time.perf_counter()
+        block(solver_fn(chunks[0][0], chunks[0][1], options))
+        first_call = time.perf_counter() - t0
+        _, median, repeats = measure(run_all, warmup=False, min_repeats=3, min_seconds=0.0)
+        return outputs, first_call, median, repeats
+
+    outs, first, seconds, reps = timed(solve_batch)
     one_chunk = seconds / len(chunks)
     status = np.concatenate([np.asarray(o[1])[: c[2]] for o, c in zip(outs, chunks, strict=True)])
     iters = np.concatenate([np.asarray(o[2])[: c[2]] for o, c in zip(outs, chunks, strict=True)])
@@ -589,17 +594,7 @@ def bench_sweep(name, robot, n_trials, n_configs, chunk, n_sequential, n_numpy, 
 
     # The same chunks with lax.map: one compiled loop over the trials, each trial's solve
     # stopping on its own (vmap runs every trial for as many iterations as the slowest).
-    mapped = []
-
-    def run_mapped():
-        mapped[:] = block([solve_mapped(xs, probs, options) for xs, probs, _ in chunks])
-
-    t0 = time.perf_counter()
-    block(solve_mapped(chunks[0][0], chunks[0][1], options))
-    first_mapped = time.perf_counter() - t0
-    _, seconds_mapped, reps_mapped = measure(
-        run_mapped, warmup=False, min_repeats=3, min_seconds=0.0
-    )
+    mapped, first_mapped, seconds_mapped, reps_mapped = timed(solve_mapped)
     agree = max(
         float(np.max(np.abs(np.asarray(a[0]) - np.asarray(b[0]))))
         for a, b in zip(outs, mapped, strict=True)
