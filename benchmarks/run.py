@@ -53,6 +53,7 @@ import numpy as np  # noqa: E402
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
+sys.path.insert(1, str(ROOT))  # jaxcal from this checkout when it is not installed
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
