@@ -16,7 +16,8 @@ Not a dependency of jaxcal or of CI. Install it next to jaxcal with
 Without it, `available()` is False and the benchmark says so in a row.
 
 The model is built from jaxcal's nominal parameters by name (world = Rz(theta0) Tz(r0); tool =
-[Rz(gamma7) Tz(b7)] Rx(alpha7) Tx(d7) Rz(theta7) Tz(r7)); nothing of jaxcal's kinematics is used.
+[Rz(gamma7) Tz(b7)] Rx(alpha7) Tx(d7) Rz(theta7) Tz(r7), with the NumPy baseline's
+elementary matrices); nothing of jaxcal's kinematics is used.
 The data must come from a robot without beta deviations, which pybotics cannot represent.
 """
 
@@ -26,6 +27,7 @@ import importlib.util
 import time
 
 import numpy as np
+from numpy_baseline import _link, _rz_tz  # the baseline's elementary 4x4 matrices
 
 INSTALL_HINT = ".venv/bin/pip install --no-deps pybotics attrs"
 # scipy's cap on its iterations' evaluations (its default is 100 x unknowns), so one slow
@@ -50,37 +52,16 @@ def _pybotics():
     return scipy.optimize, MDHKinematicChain, OptimizationHandler, optimize_accuracy, Robot, Tool
 
 
-def _rot(axis: int, angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    i, k = [(1, 2), (2, 0), (0, 1)][axis]
-    m = np.eye(4)
-    m[i, i], m[i, k], m[k, i], m[k, k] = c, -s, s, c
-    return m
-
-
-def _trans(axis: int, length: float) -> np.ndarray:
-    m = np.eye(4)
-    m[axis, 3] = length
-    return m
-
-
 def peer_robot(values: dict[str, float], n_joints: int):
     """pybotics robot from KK parameter values by name (revolute joints only)."""
     _, chain_class, _, _, robot_class, tool_class = _pybotics()
     links = np.array(
         [[values[f"{k}{j}"] for k in ("alpha", "d", "theta", "r")] for j in range(1, n_joints + 1)]
     )
-    world = _rot(2, values["theta0"]) @ _trans(2, values["r0"])
+    world = _rz_tz(values["theta0"], values["r0"])
     t = n_joints + 1
-    tool = np.eye(4)
-    if f"gamma{t}" in values:
-        tool = _rot(2, values[f"gamma{t}"]) @ _trans(2, values[f"b{t}"])
-    tool = (
-        tool
-        @ _rot(0, values[f"alpha{t}"])
-        @ _trans(0, values[f"d{t}"])
-        @ _rot(2, values[f"theta{t}"])
-        @ _trans(2, values[f"r{t}"])
+    tool = _rz_tz(values.get(f"gamma{t}", 0.0), values.get(f"b{t}", 0.0)) @ _link(
+        values[f"alpha{t}"], values[f"d{t}"], values[f"theta{t}"], values[f"r{t}"]
     )
     return robot_class(
         chain_class.from_parameters(links), tool=tool_class(matrix=tool), world_frame=world

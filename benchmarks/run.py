@@ -322,12 +322,20 @@ def numpy_free(robot, d: Data, ident) -> np.ndarray:
 # ----------------------------------------------------------------------------- sections
 
 
+def jitted_kinematics(robot):
+    """(jaxcal.dgm, jaxcal.terminal_point), each jitted over (params, q) for this structure."""
+    structure = robot.structure
+    return (
+        jax.jit(lambda p, q: jaxcal.dgm(jaxcal.Robot(structure, p), q)),
+        jax.jit(lambda p, q: jaxcal.terminal_point(jaxcal.Robot(structure, p), q)),
+    )
+
+
 def bench_dgm(name, robot, sizes, numpy_sizes, rng, transform_sizes=None):
     """jaxcal.dgm (N, 4, 4) and terminal_point, jitted over (params, q), vs NumPy's 4x4 chain.
     ``transform_sizes``: where to time jaxcal.dgm (default: all sizes; each size compiles)."""
     transform_sizes = sizes if transform_sizes is None else transform_sizes
-    jit_dgm = jax.jit(lambda p, q: jaxcal.dgm(jaxcal.Robot(robot.structure, p), q))
-    jit_point = jax.jit(lambda p, q: jaxcal.terminal_point(jaxcal.Robot(robot.structure, p), q))
+    jit_dgm, jit_point = jitted_kinematics(robot)
     lay, params = layout(robot), np.asarray(robot.params)
     for n in sizes:
         joints = _sampling.random_joints(robot, n, rng)
@@ -725,9 +733,8 @@ def bench_peers(name, robot, sizes, rng):
 
     joints = _sampling.random_joints(robot, 1000, rng)
     seconds, points = peers.dgm_seconds(values, n_joints, joints)
-    jit_point = jax.jit(lambda p, q: jaxcal.terminal_point(jaxcal.Robot(robot.structure, p), q))
+    jit_dgm, jit_point = jitted_kinematics(robot)
     err = float(np.max(np.abs(points - np.asarray(jit_point(robot.params, jnp.asarray(joints))))))
-    jit_dgm = jax.jit(lambda p, q: jaxcal.dgm(jaxcal.Robot(robot.structure, p), q))
     _, ours, _ = measure(lambda: jit_dgm(robot.params, jnp.asarray(joints)))
     add(
         "peer_dgm", name, "transform", len(joints), seconds, detail="pybotics fk, per call",
