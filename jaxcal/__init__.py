@@ -63,6 +63,7 @@ from ._identifiability import Identifiability as Identifiability  # noqa: E402
 from ._identifiability import base_values as base_values  # noqa: E402
 from ._identifiability import identify_base_parameters as identify_base_parameters  # noqa: E402
 from ._kinematics import dgm as dgm  # noqa: E402
+from ._kinematics import link_frames as link_frames  # noqa: E402
 from ._kinematics import terminal_point as terminal_point  # noqa: E402
 from ._kinematics import tool_frame as tool_frame  # noqa: E402
 from ._measurements import Problem as Problem  # noqa: E402

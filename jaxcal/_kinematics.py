@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._robot import PRISMATIC, Robot, RobotStructure
 
@@ -260,6 +261,42 @@ def tool_frame(robot: Robot, joints) -> tuple[jax.Array, jax.Array]:
     joints = _check_joints(robot, joints)
     frame = chain(robot.structure, robot.params, jnp.moveaxis(joints, -1, 0))
     return frame_to_arrays(frame)
+
+
+def link_frames(robot: Robot, joints) -> jax.Array:
+    """World-to-frame-j homogeneous transforms for j = 0 .. n+1, shape (..., n + 2, 4, 4).
+
+    Frame 0 is the base frame (after theta0, r0), frames 1..n the joint frames of eq. (1)
+    (frame j after its own joint variable), frame n+1 the tool frame: the last entry equals
+    `dgm`. Used where every link matters (URDF export, drawing a robot); the residuals use
+    the cheaper `chain` / `terminal_xyz`.
+    """
+    joints = _check_joints(robot, joints)
+    structure = robot.structure
+    batch = joints.shape[:-1]
+    flat = jnp.moveaxis(joints, -1, 0)
+    factors = _factors(structure, robot.params, flat, with_joints=True)
+    # Frame boundaries: after the base's two factors, then after each frame's trailing
+    # Trans(z, r) (a frame's factors always end with Rot(z, theta) Trans(z, r)).
+    per_frame = [2]
+    for j, slots in enumerate(structure.frame_slots, start=1):
+        is_tool = j == structure.n_joints + 1
+        count = 4 + ("beta" in slots) + (2 if is_tool and "gamma" in slots else 0)
+        per_frame.append(count)
+    ends = set(np.cumsum(per_frame) - 1)
+    frame = _identity(flat.ndim - 1)
+    out = []
+    full = (3,) + batch
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=jnp.float64), batch + (4,))
+    for i, ((kind, axis, value, _), trig) in enumerate(
+        zip(factors, _rotation_trig(factors), strict=True)
+    ):
+        frame = _rotate(frame, axis, trig) if kind == "rot" else _translate(frame, axis, value)
+        if i in ends:
+            columns = tuple(jnp.broadcast_to(column, full) for column in frame)
+            top = _entries_last(columns, 4)
+            out.append(jnp.concatenate([top, bottom], axis=-1).reshape(batch + (4, 4)))
+    return jnp.stack(out, axis=-3)
 
 
 def dgm(robot: Robot, joints) -> jax.Array:

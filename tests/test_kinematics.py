@@ -220,3 +220,17 @@ def test_wrong_parameter_count(puma, change):
     params = params[:-1] if change == "short" else np.concatenate([params, [0.1]])
     with pytest.raises(ValueError, match="31"):
         jaxcal.terminal_point(puma.with_params(params), np.zeros(6))
+
+
+def test_link_frames_match_the_oracle_frames(zoo, perturb, sample_joints):
+    """Every frame 0..n+1 of `link_frames` against the NumPy oracle's frame products, and
+    the last one against `dgm` (so the frame boundaries are the contract's)."""
+    robot = perturb(zoo, seed=3)
+    q = sample_joints(robot, 4, seed=11)
+    frames = np.asarray(jaxcal.link_frames(robot, q))
+    assert frames.shape == (4, robot.n_joints + 2, 4, 4)
+    for c in range(4):
+        expected = oracle.frames(robot.as_dict(), robot.structure.joint_types, q[c])
+        for j in range(robot.n_joints + 2):
+            np.testing.assert_allclose(frames[c, j], expected[j], atol=1e-12)
+    np.testing.assert_allclose(frames[:, -1], np.asarray(jaxcal.dgm(robot, q)), atol=1e-12)
