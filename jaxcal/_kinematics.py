@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ._robot import PRISMATIC, Robot, RobotStructure
+from ._robot import Robot, RobotStructure
 
 # A frame as columns: (x axis, y axis, z axis, origin), each an array of shape (3, *batch)
 # (the batch axes may be broadcast ones). Columns rather than rows because every elementary
@@ -65,35 +64,84 @@ def _identity(batch_ndim: int) -> Frame:
 
 
 def _factors(structure: RobotStructure, params, joints, with_joints: bool = False):
-    """The chain's elementary factors in order, as (kind, frame axis, value); with
-    ``with_joints``, a 4th entry (joint index, rate, offset, reading) on each joint's variable
-    factor, value = offset + rate * reading with rate = 1 + k_j, and None elsewhere."""
-    index = structure.index
-    out = [("rot", 2, params[index["theta0"]], None), ("trans", 2, params[index["r0"]], None)]
-    for j, slots in enumerate(structure.frame_slots, start=1):
-        is_tool = j == structure.n_joints + 1
-        if is_tool and "gamma" in slots:
-            out += [
-                ("rot", 2, params[slots["gamma"]], None),
-                ("trans", 2, params[slots["b"]], None),
-            ]
-        if "beta" in slots:
-            out.append(("rot", 1, params[slots["beta"]], None))
-        out += [("rot", 0, params[slots["alpha"]], None), ("trans", 0, params[slots["d"]], None)]
-        theta, r = params[slots["theta"]], params[slots["r"]]
-        theta_joint = r_joint = None
-        if not is_tool:
+    """The chain's elementary factors up to frame n, executed from the structure's factor
+    program, as (kind, frame axis, value); with ``with_joints``, a 4th entry (joint index,
+    rate, offset, reading) on each joint's variable factor, value = offset + rate * reading
+    with rate = 1 + k_j, and None elsewhere."""
+    out = []
+    for kind, axis, index, joint, gain in structure.chain_factors:
+        value = params[index]
+        info = None
+        if joint is not None:
             # rate stays the Python float 1.0 without a gain, so no per-reading product is made
-            rate = 1.0 + params[slots["k"]] if "k" in slots else 1.0
-            reading = joints[j - 1]
-            if structure.joint_types[j - 1] == PRISMATIC:
-                r_joint = (j - 1, rate, r, reading)
-                r = r + rate * reading
-            else:
-                theta_joint = (j - 1, rate, theta, reading)
-                theta = theta + rate * reading
-        out += [("rot", 2, theta, theta_joint), ("trans", 2, r, r_joint)]
+            rate = 1.0 + params[gain] if gain is not None else 1.0
+            reading = joints[joint]
+            info = (joint, rate, value, reading)
+            value = value + rate * reading
+        out.append((kind, axis, value, info))
     return out if with_joints else [f[:3] for f in out]
+
+
+def _tool_factors(structure: RobotStructure, params, tool: int):
+    """Tool ``tool``'s factors from frame n to its frame n+1, as (kind, axis, value, None)."""
+    return [
+        (kind, axis, params[index], None)
+        for kind, axis, index, _, _ in structure.tool_factors[tool]
+    ]
+
+
+def _apply(frame: Frame, factors, trig=None) -> Frame:
+    """Right-multiply ``frame`` by the factors in order (trig: their (cos, sin), or None to
+    compute them here, for factors without joint readings)."""
+    for i, (kind, axis, value, _) in enumerate(factors):
+        if kind == "rot":
+            cs = trig[i] if trig is not None else (jnp.cos(value), jnp.sin(value))
+            frame = _rotate(frame, axis, cs)
+        else:
+            frame = _translate(frame, axis, value)
+    return frame
+
+
+def _tool_point(structure: RobotStructure, params, tool: int):
+    """Tool ``tool``'s terminal point in frame n: three scalars (the point form of its
+    factors applied to the origin)."""
+    zero = jnp.zeros((), dtype=jnp.float64)
+    return _push_point([zero, zero, zero], _tool_factors(structure, params, tool))
+
+
+def _push_point(p, factors, trig=None):
+    """P = F_1(F_2(... F_K(p))): a 3-vector pushed through the factors from the last one."""
+    p = list(p)
+    for i in reversed(range(len(factors))):
+        kind, axis, value, _ = factors[i]
+        if kind == "trans":
+            p[axis] = p[axis] + value
+            continue
+        # Rot(axis, a) applied to the point mixes the two other coordinates.
+        a, b = {0: (1, 2), 1: (2, 0), 2: (0, 1)}[axis]
+        c, s = trig[i] if trig is not None else (jnp.cos(value), jnp.sin(value))
+        p[a], p[b] = c * p[a] - s * p[b], s * p[a] + c * p[b]
+    return p
+
+
+def _select(tools, per_tool):
+    """Per configuration, the entry of its tool: ``per_tool[k]`` where ``tools == k``
+    (elementwise: no gathers under jacfwd). ``tools`` None or a Python int: no selection."""
+    if tools is None or isinstance(tools, int):
+        return per_tool[0 if tools is None else tools]
+    out = per_tool[0]
+    for k in range(1, len(per_tool)):
+        out = jax.tree.map(lambda new, old, k=k: jnp.where(tools == k, new, old), per_tool[k], out)
+    return out
+
+
+def _tools_used(structure: RobotStructure, tools) -> list[int]:
+    """The tool indices a call needs: one for a static tool, all for a per-row array."""
+    if tools is None:
+        return [0]
+    if isinstance(tools, int):
+        return [tools]
+    return list(range(structure.n_tools))
 
 
 def _stored(x: jax.Array) -> jax.Array:
@@ -137,11 +185,12 @@ def _rotation_trig(factors) -> list:
     return trig
 
 
-def point_and_joint_jacobian(structure: RobotStructure, params, joints):
+def point_and_joint_jacobian(structure: RobotStructure, params, joints, tools=None):
     """Terminal point (3, *batch) and its derivative by each joint reading, a list of
     (3, *batch) columns: z_j x (P - O_j) for a revolute joint, z_j for a prismatic one
     (times 1 + k_j), from the joint axes met in one pass of the frame chain. Used to pull
-    configurations onto constraints, where only these few derivatives are needed."""
+    configurations onto constraints, where only these few derivatives are needed.
+    ``tools``: None (the first tool), a tool index, or a per-configuration index array."""
     frame = _identity(joints.ndim - 1)
     axes = []
     factors = _factors(structure, params, joints, with_joints=True)
@@ -150,41 +199,67 @@ def point_and_joint_jacobian(structure: RobotStructure, params, joints):
             axes.append((kind, joint[:2], frame[2], frame[3]))
         frame = _rotate(frame, axis, trig) if kind == "rot" else _translate(frame, axis, value)
     full = (3,) + joints.shape[1:]
-    point = jnp.broadcast_to(frame[3], full)
+    local = _select(
+        tools,
+        {k: _tool_point(structure, params, k) for k in _tools_used(structure, tools)},
+    )
+    x, y, z, origin = frame
+    point = jnp.broadcast_to(
+        origin + x * _lift(local[0]) + y * _lift(local[1]) + z * _lift(local[2]), full
+    )
     columns = [None] * structure.n_joints
-    for kind, (j, rate), z, origin in axes:
-        z = jnp.broadcast_to(z, full)
+    for kind, (j, rate), z_axis, joint_origin in axes:
+        z_axis = jnp.broadcast_to(z_axis, full)
         if kind == "rot":
-            d = point - origin
+            d = point - joint_origin
             column = jnp.stack(
-                [z[1] * d[2] - z[2] * d[1], z[2] * d[0] - z[0] * d[2], z[0] * d[1] - z[1] * d[0]]
+                [
+                    z_axis[1] * d[2] - z_axis[2] * d[1],
+                    z_axis[2] * d[0] - z_axis[0] * d[2],
+                    z_axis[0] * d[1] - z_axis[1] * d[0],
+                ]
             )
         else:
-            column = z
+            column = z_axis
         columns[j] = _lift(rate) * column
     return point, columns
 
 
-def chain(structure: RobotStructure, params: jax.Array, joints: jax.Array) -> Frame:
+def _check_params(structure: RobotStructure, params) -> None:
+    if params.shape != (structure.n_params,):
+        raise ValueError(
+            f"parameter vector has shape {params.shape}, but the robot has "
+            f"{structure.n_params} parameters; give one value per name in parameter_names"
+        )
+
+
+def flange(structure: RobotStructure, params: jax.Array, joints: jax.Array) -> Frame:
+    """World-to-frame-n as columns (3, *batch), for readings ``joints`` of shape (n, *batch)."""
+    _check_params(structure, params)
+    frame = _identity(joints.ndim - 1)
+    factors = _factors(structure, params, joints, with_joints=True)
+    return _apply(frame, factors, _rotation_trig(factors))
+
+
+def chain(structure: RobotStructure, params: jax.Array, joints: jax.Array, tools=None) -> Frame:
     """World-to-tool frame as columns (3, *batch), for readings ``joints`` of shape (n, *batch).
 
     ``params`` is the parameter vector in the contract's order (radians, metres). Joint j
     contributes theta_j + (1 + k_j) q_j (revolute) or r_j + (1 + k_j) q_j (prismatic).
+    ``tools``: None (the first tool), a tool index, or an index array of shape batch.
     """
-    if params.shape != (structure.n_params,):
-        raise ValueError(
-            f"parameter vector has shape {params.shape}, but {structure.name} has "
-            f"{structure.n_params} parameters; give one value per name in parameter_names"
-        )
-    frame = _identity(joints.ndim - 1)
-    factors = _factors(structure, params, joints, with_joints=True)
-    for (kind, axis, value, _), trig in zip(factors, _rotation_trig(factors), strict=True):
-        frame = _rotate(frame, axis, trig) if kind == "rot" else _translate(frame, axis, value)
+    frame = flange(structure, params, joints)
     full = (3,) + joints.shape[1:]
-    return tuple(jnp.broadcast_to(column, full) for column in frame)
+    per_tool = {
+        k: tuple(
+            jnp.broadcast_to(c, full) for c in _apply(frame, _tool_factors(structure, params, k))
+        )
+        for k in _tools_used(structure, tools)
+    }
+    return _select(tools, per_tool)
 
 
-def terminal_xyz(structure: RobotStructure, params: jax.Array, joints: jax.Array):
+def terminal_xyz(structure: RobotStructure, params: jax.Array, joints: jax.Array, tools=None):
     """Terminal point (px, py, pz), each of shape batch, for readings ``joints`` (n, *batch).
 
     The point form of the chain: the tool origin is pushed through the elementary factors from
@@ -192,26 +267,16 @@ def terminal_xyz(structure: RobotStructure, params: jax.Array, joints: jax.Array
     whole frame. For residuals of the terminal point alone (position, plane, point) this is
     what the observation matrix differentiates: measured here, `jacfwd` of the plane residual
     costs ~0.7 us per configuration this way against ~9 us through the frame form, whose
-    rotation columns XLA then carries through every tangent.
+    rotation columns XLA then carries through every tangent. With several tools, each tool's
+    point in frame n (three scalars) is selected per configuration before the push.
     """
-    if params.shape != (structure.n_params,):
-        raise ValueError(
-            f"parameter vector has shape {params.shape}, but {structure.name} has "
-            f"{structure.n_params} parameters; give one value per name in parameter_names"
-        )
-    zero = jnp.zeros((), dtype=jnp.float64)
-    p = [zero, zero, zero]
+    _check_params(structure, params)
+    local = _select(
+        tools,
+        {k: _tool_point(structure, params, k) for k in _tools_used(structure, tools)},
+    )
     factors = _factors(structure, params, joints, with_joints=True)
-    for (kind, axis, value, _), trig in reversed(
-        list(zip(factors, _rotation_trig(factors), strict=True))
-    ):
-        if kind == "trans":
-            p[axis] = p[axis] + value
-            continue
-        # Rot(axis, a) applied to the point mixes the two other coordinates.
-        i, k = {0: (1, 2), 1: (2, 0), 2: (0, 1)}[axis]
-        c, s = trig
-        p[i], p[k] = c * p[i] - s * p[k], s * p[i] + c * p[k]
+    p = _push_point(local, factors, _rotation_trig(factors))
     shape = joints.shape[1:]
     return tuple(jnp.broadcast_to(v, shape) for v in p)
 
@@ -245,65 +310,65 @@ def frame_to_arrays(frame: Frame) -> tuple[jax.Array, jax.Array]:
     return rotation, jnp.stack([frame[3][i] for i in range(3)], axis=-1)
 
 
-def terminal_point(robot: Robot, joints) -> jax.Array:
+def _homogeneous(frame: Frame, batch) -> jax.Array:
+    top = _entries_last(frame, 4)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), batch + (4,))
+    return jnp.concatenate([top, bottom], axis=-1).reshape(batch + (4, 4))
+
+
+def terminal_point(robot: Robot, joints, tool=None) -> jax.Array:
     """Terminal point (origin of frame n+1) in the world frame, shape (..., 3).
 
-    ``joints`` has shape (..., n): any leading batch shape. Pure and differentiable in both
-    ``robot.params`` and ``joints``; compose with `jax.jit`, `jax.vmap`, `jax.jacfwd`.
+    ``joints`` has shape (..., n): any leading batch shape; ``tool``: a tool name or index
+    (default: the first tool). Pure and differentiable in both ``robot.params`` and
+    ``joints``; compose with `jax.jit`, `jax.vmap`, `jax.jacfwd`.
     """
     joints = _check_joints(robot, joints)
-    frame = chain(robot.structure, robot.params, jnp.moveaxis(joints, -1, 0))
+    tools = robot.structure.tool_index(tool)
+    frame = chain(robot.structure, robot.params, jnp.moveaxis(joints, -1, 0), tools)
     return jnp.moveaxis(frame[3], 0, -1)
 
 
-def tool_frame(robot: Robot, joints) -> tuple[jax.Array, jax.Array]:
+def tool_frame(robot: Robot, joints, tool=None) -> tuple[jax.Array, jax.Array]:
     """Tool frame in the world: rotation (..., 3, 3) and position (..., 3)."""
     joints = _check_joints(robot, joints)
-    frame = chain(robot.structure, robot.params, jnp.moveaxis(joints, -1, 0))
+    tools = robot.structure.tool_index(tool)
+    frame = chain(robot.structure, robot.params, jnp.moveaxis(joints, -1, 0), tools)
     return frame_to_arrays(frame)
 
 
-def link_frames(robot: Robot, joints) -> jax.Array:
+def link_frames(robot: Robot, joints, tool=None) -> jax.Array:
     """World-to-frame-j homogeneous transforms for j = 0 .. n+1, shape (..., n + 2, 4, 4).
 
-    Frame 0 is the base frame (after theta0, r0), frames 1..n the joint frames of eq. (1)
-    (frame j after its own joint variable), frame n+1 the tool frame: the last entry equals
-    `dgm`. Used where every link matters (URDF export, drawing a robot); the residuals use
-    the cheaper `chain` / `terminal_xyz`.
+    Frame 0 is the base frame, frames 1..n the joint frames of eq. (1) (frame j after its
+    own joint variable), frame n+1 the frame of ``tool`` (default the first): the last entry
+    equals `dgm`. Used where every link matters (URDF export, drawing a robot); the
+    residuals use the cheaper `chain` / `terminal_xyz`.
     """
     joints = _check_joints(robot, joints)
     structure = robot.structure
     batch = joints.shape[:-1]
     flat = jnp.moveaxis(joints, -1, 0)
     factors = _factors(structure, robot.params, flat, with_joints=True)
-    # Frame boundaries: after the base's two factors, then after each frame's trailing
-    # Trans(z, r) (a frame's factors always end with Rot(z, theta) Trans(z, r)).
-    per_frame = [2]
-    for j, slots in enumerate(structure.frame_slots, start=1):
-        is_tool = j == structure.n_joints + 1
-        count = 4 + ("beta" in slots) + (2 if is_tool and "gamma" in slots else 0)
-        per_frame.append(count)
-    ends = set(np.cumsum(per_frame) - 1)
+    ends = set(structure.frame_ends)
     frame = _identity(flat.ndim - 1)
-    out = []
     full = (3,) + batch
-    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=jnp.float64), batch + (4,))
+    out = []
     for i, ((kind, axis, value, _), trig) in enumerate(
         zip(factors, _rotation_trig(factors), strict=True)
     ):
         frame = _rotate(frame, axis, trig) if kind == "rot" else _translate(frame, axis, value)
         if i in ends:
-            columns = tuple(jnp.broadcast_to(column, full) for column in frame)
-            top = _entries_last(columns, 4)
-            out.append(jnp.concatenate([top, bottom], axis=-1).reshape(batch + (4, 4)))
+            out.append(_homogeneous(tuple(jnp.broadcast_to(c, full) for c in frame), batch))
+    k = structure.tool_index(tool)
+    tip = _apply(frame, _tool_factors(structure, robot.params, k))
+    out.append(_homogeneous(tuple(jnp.broadcast_to(c, full) for c in tip), batch))
     return jnp.stack(out, axis=-3)
 
 
-def dgm(robot: Robot, joints) -> jax.Array:
+def dgm(robot: Robot, joints, tool=None) -> jax.Array:
     """World-to-tool homogeneous transform, eq. (1): shape (..., 4, 4)."""
     joints = _check_joints(robot, joints)
-    frame = chain(robot.structure, robot.params, jnp.moveaxis(joints, -1, 0))
-    batch = joints.shape[:-1]
-    top = _entries_last(frame, 4)
-    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), batch + (4,))
-    return jnp.concatenate([top, bottom], axis=-1).reshape(batch + (4, 4))
+    tools = robot.structure.tool_index(tool)
+    frame = chain(robot.structure, robot.params, jnp.moveaxis(joints, -1, 0), tools)
+    return _homogeneous(frame, joints.shape[:-1])

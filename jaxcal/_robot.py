@@ -1,24 +1,37 @@
-"""Robot model in Khalil-Kleinfinger notation (INTERFACE.md sections 1 and 3).
+"""Robot model in Khalil-Kleinfinger notation (INTERFACE.md sections 1, 3 and 7).
 
 A robot is an immutable pytree: its *structure* (joint types, which frames carry beta, whether
-joints have gain errors, whether the tool frame is general) is static and hashable, so it decides
-shapes and is baked into compiled code; its *parameters* are one float64 `jax.Array` in the
-contract's order, so they can be differentiated, vmapped and traced.
+joints have gain errors, the base and tool forms) is static and hashable, so it decides shapes
+and is baked into compiled code; its *parameters* are one float64 `jax.Array` in the contract's
+order, so they can be differentiated, vmapped and traced. What only describes the robot (its
+name, the angle unit of its file, its joint ranges, a prior, the URDF it came from) is
+`RobotInfo`: it rides along with the robot but is neither hashed nor traced, so renaming a robot
+or changing its joint ranges never recompiles anything.
 
-Parameter order (INTERFACE.md section 3)::
+Parameter order (INTERFACE.md sections 3 and 7)::
 
-    theta0, r0,
+    base: theta0, r0                      (or base.x, base.y, base.z, base.roll, base.pitch,
+                                           base.yaw for a general [base] xyz / rpy frame)
     for j = 1..n: [beta_j], alpha_j, d_j, theta_j, r_j, [k_j]
-    tool (j = n+1): [gamma_j, b_j], alpha_j, d_j, theta_j, r_j
+    each tool (j = n+1): [gamma_j, b_j], alpha_j, d_j, theta_j, r_j   (a frame tool)
+                         x_j, y_j, z_j                                (a point tool)
+    named tools ([[tool]] tables) suffix their names: alpha7.probe, x7.smr1, ...
 
 All angles are radians internally; the file's angle unit is kept only for writing back.
+
+The chain itself is described once, here, as a *factor program* (`RobotStructure.chain_factors`
+and `tool_factors`): every elementary factor Rot(axis, .) or Trans(axis, .) of eq. (1) in order,
+with the index of the parameter it takes and, for the joint variable, the joint and its gain.
+The kinematics only executes that program, so a new base or tool form is one entry here.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from functools import cached_property
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -28,39 +41,82 @@ REVOLUTE = "revolute"
 PRISMATIC = "prismatic"
 JOINT_TYPES = (REVOLUTE, PRISMATIC)
 
-# Parameters that are angles (converted with the file's angle unit); the rest are lengths or
-# dimensionless gains.
-_ANGLE_KINDS = frozenset({"theta", "alpha", "beta", "gamma"})
+# Base forms: Khalil-Kleinfinger's Rot(z, theta0) Trans(z, r0), or a general frame
+# Trans(x, y, z) Rot(z, yaw) Rot(y, pitch) Rot(x, roll) (INTERFACE.md section 7).
+BASE_KK = "kk"
+BASE_FRAME = "frame"
+BASE_KINDS = (BASE_KK, BASE_FRAME)
+
+# Tool forms: the KK tool frame (alpha, d, theta, r), the general one that adds (gamma, b)
+# first, and a point (x, y, z) in frame n.
+TOOL_FRAME = "frame"
+TOOL_GENERAL = "general"
+TOOL_POINT = "point"
+TOOL_KINDS = (TOOL_FRAME, TOOL_GENERAL, TOOL_POINT)
+
+TOOL_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+
+# Parameter kinds that are angles (converted with the file's angle unit), lengths (metres) and
+# gains (dimensionless).
+ANGLE_KINDS = frozenset({"theta", "alpha", "beta", "gamma", "roll", "pitch", "yaw"})
+LENGTH_KINDS = frozenset({"d", "r", "b", "x", "y", "z"})
+GAIN_KINDS = frozenset({"k"})
 
 # Default joint ranges used when a file gives none: a full turn for revolute joints, and a
 # modest stroke for prismatic ones (metres).
 DEFAULT_REVOLUTE_RANGE = (-math.pi, math.pi)
 DEFAULT_PRISMATIC_RANGE = (0.0, 0.5)
 
+# One elementary factor of the chain: ("rot" | "trans", frame axis 0/1/2, parameter index,
+# joint index (0-based) or None, gain parameter index or None). The joint variable factor's
+# value is param + (1 + k) q.
+Factor = tuple[str, int, int, "int | None", "int | None"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ToolSpec:
+    """The static form of one tool: its name ("" for the file's single unnamed [tool]) and
+    kind (``"frame"``, ``"general"`` or ``"point"``)."""
+
+    name: str = ""
+    kind: str = TOOL_FRAME
+
+    def __post_init__(self):
+        if self.kind not in TOOL_KINDS:
+            raise ValueError(f"unknown tool kind {self.kind!r}; use one of {TOOL_KINDS}")
+        if self.name and not TOOL_NAME.match(self.name):
+            raise ValueError(
+                f"tool name {self.name!r} is not valid; use letters, digits, '_' and '-'"
+            )
+
+    def parameter_kinds(self) -> tuple[str, ...]:
+        if self.kind == TOOL_POINT:
+            return ("x", "y", "z")
+        head = ("gamma", "b") if self.kind == TOOL_GENERAL else ()
+        return head + ("alpha", "d", "theta", "r")
+
 
 @dataclasses.dataclass(frozen=True)
 class RobotStructure:
-    """The static part of a robot: everything that decides shapes and code paths.
+    """The static part of a robot: only what decides shapes and code paths.
 
     Attributes:
-        name: human-readable robot name.
         joint_types: ``"revolute"`` or ``"prismatic"`` for joints 1..n.
         has_beta: whether frame j (1..n) carries Hayati's beta parameter (axis j parallel to
             axis j-1 in the nominal model, or forced by the file).
         gains: whether every joint has a gain-error parameter k_j.
-        general_tool: whether the tool frame carries (gamma, b) as parameters.
-        joint_ranges: (low, high) reading range per joint, radians or metres, used to draw
-            random configurations.
-        angle_unit: the unit angles are written back in (``"deg"`` or ``"rad"``).
+        general_tool: shorthand for a single unnamed tool with (gamma, b); ignored when
+            ``tools`` is given.
+        base: ``"kk"`` (theta0, r0) or ``"frame"`` (xyz / rpy).
+        tools: the tools, in file order (default: one unnamed tool).
     """
 
-    name: str
     joint_types: tuple[str, ...]
     has_beta: tuple[bool, ...]
     gains: bool = False
     general_tool: bool = False
-    joint_ranges: tuple[tuple[float, float], ...] = ()
-    angle_unit: str = "rad"
+    base: str = BASE_KK
+    tools: tuple[ToolSpec, ...] = ()
 
     def __post_init__(self):
         if any(t not in JOINT_TYPES for t in self.joint_types):
@@ -68,36 +124,126 @@ class RobotStructure:
             raise ValueError(f"unknown joint type {bad[0]!r}: use 'revolute' or 'prismatic'")
         if len(self.has_beta) != len(self.joint_types):
             raise ValueError("has_beta must have one entry per joint")
-        if not self.joint_ranges:
-            ranges = tuple(
-                DEFAULT_REVOLUTE_RANGE if t == REVOLUTE else DEFAULT_PRISMATIC_RANGE
-                for t in self.joint_types
-            )
-            object.__setattr__(self, "joint_ranges", ranges)
-        if len(self.joint_ranges) != len(self.joint_types):
-            raise ValueError("joint_ranges must have one entry per joint")
-        if self.angle_unit not in ("deg", "rad"):
-            raise ValueError(f"angle_unit must be 'deg' or 'rad', not {self.angle_unit!r}")
+        if self.base not in BASE_KINDS:
+            raise ValueError(f"unknown base form {self.base!r}; use one of {BASE_KINDS}")
+        if not self.tools:
+            kind = TOOL_GENERAL if self.general_tool else TOOL_FRAME
+            object.__setattr__(self, "tools", (ToolSpec("", kind),))
+        object.__setattr__(self, "tools", tuple(self.tools))
+        object.__setattr__(self, "general_tool", self.tools[0].kind == TOOL_GENERAL)
+        names = [t.name for t in self.tools]
+        if len(self.tools) > 1 and not all(names):
+            raise ValueError("with several tools every tool needs a name")
+        if len(set(names)) != len(names):
+            dup = next(n for n in names if names.count(n) > 1)
+            raise ValueError(f"tool name {dup!r} appears twice; give each tool its own name")
 
     @property
     def n_joints(self) -> int:
         return len(self.joint_types)
 
+    @property
+    def n_tools(self) -> int:
+        return len(self.tools)
+
+    @property
+    def tool_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.tools)
+
+    def tool_index(self, tool) -> int:
+        """Index of a tool given by name or index (None: the first tool)."""
+        if tool is None:
+            return 0
+        if isinstance(tool, int | np.integer) and not isinstance(tool, bool):
+            if 0 <= tool < self.n_tools:
+                return int(tool)
+            raise ValueError(f"tool index {tool} is out of range; the robot has {self.n_tools}")
+        if tool in self.tool_names:
+            return self.tool_names.index(tool)
+        known = ", ".join(repr(n) for n in self.tool_names)
+        raise ValueError(f"the robot has no tool {tool!r}; its tools are {known}")
+
     @cached_property
-    def parameter_names(self) -> tuple[str, ...]:
-        """Parameter names in the contract's default order (INTERFACE.md section 3)."""
-        names = ["theta0", "r0"]
+    def _layout(self):
+        """(names, chain factors, frame ends, tool factors): the factor program, once."""
+        names: list[str] = []
+
+        def add(name: str) -> int:
+            names.append(name)
+            return len(names) - 1
+
+        chain: list[Factor] = []
+        ends: list[int] = []
+        if self.base == BASE_KK:
+            chain += [("rot", 2, add("theta0"), None, None), ("trans", 2, add("r0"), None, None)]
+        else:
+            x, y, z = add("base.x"), add("base.y"), add("base.z")
+            roll, pitch, yaw = add("base.roll"), add("base.pitch"), add("base.yaw")
+            chain += [
+                ("trans", 0, x, None, None),
+                ("trans", 1, y, None, None),
+                ("trans", 2, z, None, None),
+                ("rot", 2, yaw, None, None),
+                ("rot", 1, pitch, None, None),
+                ("rot", 0, roll, None, None),
+            ]
+        ends.append(len(chain) - 1)
         for j in range(1, self.n_joints + 1):
-            if self.has_beta[j - 1]:
-                names.append(f"beta{j}")
-            names += [f"alpha{j}", f"d{j}", f"theta{j}", f"r{j}"]
-            if self.gains:
-                names.append(f"k{j}")
+            beta = add(f"beta{j}") if self.has_beta[j - 1] else None
+            alpha, d, theta, r = (add(f"{k}{j}") for k in ("alpha", "d", "theta", "r"))
+            gain = add(f"k{j}") if self.gains else None
+            if beta is not None:
+                chain.append(("rot", 1, beta, None, None))
+            revolute = self.joint_types[j - 1] == REVOLUTE
+            chain += [
+                ("rot", 0, alpha, None, None),
+                ("trans", 0, d, None, None),
+                ("rot", 2, theta, j - 1 if revolute else None, gain if revolute else None),
+                ("trans", 2, r, None if revolute else j - 1, None if revolute else gain),
+            ]
+            ends.append(len(chain) - 1)
         t = self.n_joints + 1
-        if self.general_tool:
-            names += [f"gamma{t}", f"b{t}"]
-        names += [f"alpha{t}", f"d{t}", f"theta{t}", f"r{t}"]
-        return tuple(names)
+        tools = []
+        for tool in self.tools:
+            suffix = f".{tool.name}" if tool.name else ""
+            idx = {k: add(f"{k}{t}{suffix}") for k in tool.parameter_kinds()}
+            if tool.kind == TOOL_POINT:
+                factors = [("trans", a, idx[k], None, None) for a, k in enumerate("xyz")]
+            else:
+                factors = []
+                if tool.kind == TOOL_GENERAL:
+                    factors += [
+                        ("rot", 2, idx["gamma"], None, None),
+                        ("trans", 2, idx["b"], None, None),
+                    ]
+                factors += [
+                    ("rot", 0, idx["alpha"], None, None),
+                    ("trans", 0, idx["d"], None, None),
+                    ("rot", 2, idx["theta"], None, None),
+                    ("trans", 2, idx["r"], None, None),
+                ]
+            tools.append(tuple(factors))
+        return tuple(names), tuple(chain), tuple(ends), tuple(tools)
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        """Parameter names in the contract's default order (INTERFACE.md sections 3, 7)."""
+        return self._layout[0]
+
+    @property
+    def chain_factors(self) -> tuple[Factor, ...]:
+        """Base and joint factors up to frame n, in order."""
+        return self._layout[1]
+
+    @property
+    def frame_ends(self) -> tuple[int, ...]:
+        """Index in `chain_factors` of the last factor of frames 0..n."""
+        return self._layout[2]
+
+    @property
+    def tool_factors(self) -> tuple[tuple[Factor, ...], ...]:
+        """Per tool, the factors from frame n to its frame n+1."""
+        return self._layout[3]
 
     @property
     def n_params(self) -> int:
@@ -109,45 +255,100 @@ class RobotStructure:
         return {name: i for i, name in enumerate(self.parameter_names)}
 
     @cached_property
-    def frame_slots(self) -> tuple[dict[str, int], ...]:
-        """For frames 1..n+1: kind ('beta', 'alpha', ...) -> index in the parameter vector."""
-        slots = []
-        for j in range(1, self.n_joints + 2):
-            kinds = {}
-            for kind in ("beta", "alpha", "d", "theta", "r", "k", "gamma", "b"):
-                name = f"{kind}{j}"
-                if name in self.index:
-                    kinds[kind] = self.index[name]
-            slots.append(kinds)
-        return tuple(slots)
+    def kinds(self) -> tuple[str, ...]:
+        """Per parameter its kind: 'theta', 'd', 'x', 'roll', 'k', ..."""
+        return tuple(parameter_kind(n) for n in self.parameter_names)
 
     @cached_property
     def angle_mask(self) -> np.ndarray:
         """True where a parameter is an angle (radians inside, the file's unit outside)."""
-        return np.array([_kind_of(n) in _ANGLE_KINDS for n in self.parameter_names])
+        return np.array([k in ANGLE_KINDS for k in self.kinds])
 
     @cached_property
     def length_mask(self) -> np.ndarray:
         """True where a parameter is a length (metres)."""
-        return np.array([_kind_of(n) in ("d", "r", "b") for n in self.parameter_names])
+        return np.array([k in LENGTH_KINDS for k in self.kinds])
+
+    @cached_property
+    def gain_mask(self) -> np.ndarray:
+        return np.array([k in GAIN_KINDS for k in self.kinds])
+
+    @cached_property
+    def revolute_mask(self) -> np.ndarray:
+        return np.array([t == REVOLUTE for t in self.joint_types])
+
+
+def parameter_kind(name: str) -> str:
+    """'alpha3' -> 'alpha'; 'theta0' -> 'theta'; 'x7.smr1' -> 'x'; 'base.roll' -> 'roll';
+    'plane0.a' -> 'plane'."""
+    if name.startswith("base."):
+        return name[5:]
+    head = name.split(".", 1)[0]
+    return head.rstrip("0123456789")
+
+
+def default_range(joint_type: str) -> tuple[float, float]:
+    return DEFAULT_REVOLUTE_RANGE if joint_type == REVOLUTE else DEFAULT_PRISMATIC_RANGE
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotInfo:
+    """What describes a robot without deciding its code: never hashed or traced.
+
+    Attributes:
+        name: human-readable robot name.
+        angle_unit: the unit angles are written back in (``"deg"`` or ``"rad"``).
+        joint_ranges: (low, high) reading range per joint, radians or metres (the file's
+            ``qmin``/``qmax``, or a default where the file gives none).
+        ranges_given: per joint, whether the file gave its range (then readings outside it
+            are refused; defaults only guide random configurations).
+        prior: the robot file's ``[prior]`` table, radians and metres: ``length``, ``angle``,
+            ``gain`` and per-parameter sigmas, by name.
+        tables: other tables kept verbatim through reading and writing (``urdf``).
+    """
+
+    name: str = "robot"
+    angle_unit: str = "rad"
+    joint_ranges: tuple[tuple[float, float], ...] = ()
+    ranges_given: tuple[bool, ...] = ()
+    prior: dict[str, float] = dataclasses.field(default_factory=dict)
+    tables: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.angle_unit not in ("deg", "rad"):
+            raise ValueError(f"angle_unit must be 'deg' or 'rad', not {self.angle_unit!r}")
+
+    def for_structure(self, structure: RobotStructure) -> RobotInfo:
+        """This info with joint ranges completed (defaults) for ``structure``'s joints."""
+        n = structure.n_joints
+        ranges = tuple(self.joint_ranges)
+        given = tuple(self.ranges_given)
+        if len(ranges) != n:
+            if ranges:
+                raise ValueError(f"joint_ranges has {len(ranges)} entries for {n} joints")
+            ranges = tuple(default_range(t) for t in structure.joint_types)
+            given = (False,) * n
+        if len(given) != n:
+            given = (True,) * n
+        return dataclasses.replace(self, joint_ranges=ranges, ranges_given=given)
+
+
+class _Unhashed:
+    """A box that every other box equals: `RobotInfo` rides in a robot's pytree metadata
+    without taking part in jit's cache keys (renaming a robot must not recompile). A robot
+    built *inside* a traced function therefore carries the info of the call that was traced;
+    set it again with `Robot.with_info` where that matters."""
+
+    __slots__ = ("value",)
+
+    def __init__(self, value):
+        self.value = value
+
+    def __eq__(self, other):
+        return isinstance(other, _Unhashed)
 
     def __hash__(self):
-        return hash(
-            (
-                self.name,
-                self.joint_types,
-                self.has_beta,
-                self.gains,
-                self.general_tool,
-                self.joint_ranges,
-                self.angle_unit,
-            )
-        )
-
-
-def _kind_of(name: str) -> str:
-    """'alpha3' -> 'alpha'; 'theta0' -> 'theta'."""
-    return name.rstrip("0123456789")
+        return 0
 
 
 @jax.tree_util.register_pytree_node_class
@@ -156,18 +357,29 @@ class Robot:
     """A robot: static structure plus a float64 parameter vector (radians, metres).
 
     A pytree whose only leaf is ``params``, so ``jax.jit``, ``jax.vmap`` and ``jax.grad`` see
-    the geometry as data and the structure as part of the compiled program.
+    the geometry as data and the structure as part of the compiled program; ``info`` (name,
+    units, joint ranges, prior) is carried along, unhashed.
     """
 
     structure: RobotStructure
     params: jax.Array
+    info: RobotInfo = None  # type: ignore[assignment]
+
+    def __post_init__(self):
+        info = self.info if self.info is not None else RobotInfo()
+        if len(info.joint_ranges) != self.structure.n_joints or len(info.ranges_given) != len(
+            info.joint_ranges
+        ):
+            info = info.for_structure(self.structure)
+        object.__setattr__(self, "info", info)
 
     def tree_flatten(self):
-        return (self.params,), self.structure
+        return (self.params,), (self.structure, _Unhashed(self.info))
 
     @classmethod
-    def tree_unflatten(cls, structure, leaves):
-        return cls(structure, leaves[0])
+    def tree_unflatten(cls, aux, leaves):
+        structure, info = aux
+        return cls(structure, leaves[0], info.value)
 
     @property
     def parameter_names(self) -> tuple[str, ...]:
@@ -179,11 +391,30 @@ class Robot:
 
     @property
     def name(self) -> str:
-        return self.structure.name
+        return self.info.name
+
+    @property
+    def joint_ranges(self) -> tuple[tuple[float, float], ...]:
+        return self.info.joint_ranges
+
+    @property
+    def angle_unit(self) -> str:
+        return self.info.angle_unit
+
+    def joint_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) reading arrays over the joints."""
+        ranges = np.asarray(self.joint_ranges, dtype=np.float64).reshape(-1, 2)
+        return ranges[:, 0].copy(), ranges[:, 1].copy()
 
     def with_params(self, params) -> Robot:
-        """The same structure with other parameter values."""
-        return Robot(self.structure, jnp.asarray(params, dtype=jnp.float64))
+        """The same structure and info with other parameter values."""
+        return Robot(self.structure, jnp.asarray(params, dtype=jnp.float64), self.info)
+
+    def with_info(self, **changes) -> Robot:
+        """The same robot with some `RobotInfo` fields replaced (name, joint_ranges, ...)."""
+        if "joint_ranges" in changes and "ranges_given" not in changes:
+            changes["ranges_given"] = (True,) * len(changes["joint_ranges"])
+        return Robot(self.structure, self.params, dataclasses.replace(self.info, **changes))
 
     def param(self, name: str) -> float:
         """One parameter's value (radians or metres), as a Python float."""

@@ -16,19 +16,31 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._robot import (
-    DEFAULT_PRISMATIC_RANGE,
-    DEFAULT_REVOLUTE_RANGE,
+    ANGLE_KINDS,
+    BASE_FRAME,
+    BASE_KK,
     JOINT_TYPES,
+    LENGTH_KINDS,
     REVOLUTE,
+    TOOL_FRAME,
+    TOOL_GENERAL,
+    TOOL_POINT,
     Robot,
+    RobotInfo,
     RobotStructure,
+    ToolSpec,
     axes_parallel,
+    default_range,
+    parameter_kind,
 )
 
-_TOP_KEYS = ("name", "angle_unit", "gains", "base", "joint", "tool")
-_BASE_KEYS = ("theta", "r")
+_TOP_KEYS = ("name", "angle_unit", "gains", "base", "joint", "tool", "prior", "urdf")
+_BASE_KEYS = ("theta", "r", "xyz", "rpy")
 _JOINT_KEYS = ("type", "alpha", "d", "theta", "r", "beta", "parallel", "k", "qmin", "qmax")
-_TOOL_KEYS = ("alpha", "d", "theta", "r", "gamma", "b")
+_TOOL_KEYS = ("name", "alpha", "d", "theta", "r", "gamma", "b", "point")
+_PRIOR_CLASSES = ("length", "angle", "gain")
+# Tables kept verbatim through reading and writing (metadata of other tools).
+PASSTHROUGH_TABLES = ("urdf",)
 
 
 def _check_keys(table: dict, allowed: tuple[str, ...], where: str, source: str) -> None:
@@ -42,40 +54,132 @@ def _check_keys(table: dict, allowed: tuple[str, ...], where: str, source: str) 
             )
 
 
+def _as_float(value, what: str, source: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{source}: {what} must be a number, not {type(value).__name__} {value!r}")
+    try:
+        number = float(value)
+    except OverflowError:
+        raise ValueError(f"{source}: {what} is too large for a float") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{source}: {what} is {value}; give a finite number")
+    return number
+
+
 def _number(table: dict, key: str, where: str, source: str, default: float | None = 0.0):
     if key not in table:
         if default is None:
             raise ValueError(f"{source}: {where} needs a value for {key!r}")
         return float(default)
+    return _as_float(table[key], f"{where}.{key}", source)
+
+
+def _triple(table: dict, key: str, where: str, source: str) -> list[float]:
     value = table[key]
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(
-            f"{source}: {where}.{key} must be a number, not {type(value).__name__} {value!r}"
-        )
-    try:
-        number = float(value)
-    except OverflowError:
-        raise ValueError(f"{source}: {where}.{key} is too large for a float") from None
-    if not math.isfinite(number):
-        raise ValueError(f"{source}: {where}.{key} is {value}; give a finite number")
-    return number
+    if not isinstance(value, list) or len(value) != 3:
+        raise ValueError(f"{source}: {where}.{key} must be a list of three numbers [a, b, c]")
+    return [_as_float(v, f"{where}.{key}", source) for v in value]
 
 
 _PLAUSIBLE_LENGTH = 1000.0  # m
 
 
-def _names_preview(types, has_beta, gains, general_tool):
-    return RobotStructure(
-        "check", tuple(types), tuple(has_beta), gains, general_tool
-    ).parameter_names
+def _table(doc: dict, key: str, source: str) -> dict:
+    value = doc.get(key, {})
+    if not isinstance(value, dict):
+        raise ValueError(f"{source}: [{key}] must be a table")
+    return value
 
 
-def _length_flags(types, has_beta, gains, general_tool):
-    return RobotStructure("check", tuple(types), tuple(has_beta), gains, general_tool).length_mask
+def _read_base(base: dict, to_rad, source: str) -> tuple[str, list[float]]:
+    _check_keys(base, _BASE_KEYS, "[base]", source)
+    general = "xyz" in base or "rpy" in base
+    if general and ("theta" in base or "r" in base):
+        raise ValueError(
+            f"{source}: [base] gives both theta/r and xyz/rpy; use one form (xyz/rpy for a "
+            "general frame)"
+        )
+    if not general:
+        return BASE_KK, [
+            to_rad(_number(base, "theta", "[base]", source)),
+            _number(base, "r", "[base]", source),
+        ]
+    xyz = _triple(base, "xyz", "[base]", source) if "xyz" in base else [0.0, 0.0, 0.0]
+    rpy = _triple(base, "rpy", "[base]", source) if "rpy" in base else [0.0, 0.0, 0.0]
+    return BASE_FRAME, xyz + [to_rad(a) for a in rpy]
+
+
+def _read_tool(tool: dict, where: str, to_rad, source: str, named: bool):
+    """(ToolSpec, values in the kind's parameter order)."""
+    if not isinstance(tool, dict):
+        raise ValueError(f"{source}: {where} must be a table")
+    _check_keys(tool, _TOOL_KEYS, where, source)
+    name = tool.get("name", "")
+    if named:
+        if not isinstance(name, str) or not name:
+            raise ValueError(
+                f'{source}: {where} needs a name (name = "probe"); every [[tool]] table is named'
+            )
+    elif "name" in tool:
+        if not isinstance(name, str):
+            raise ValueError(f"{source}: {where}.name must be a string")
+    if not isinstance(name, str) or (name and not _valid_tool_name(name)):
+        raise ValueError(
+            f"{source}: {where}.name {name!r} is not valid; use letters, digits, '_' and '-'"
+        )
+    if "point" in tool:
+        others = [k for k in tool if k not in ("name", "point")]
+        if others:
+            raise ValueError(
+                f"{source}: {where} gives point and {others[0]!r}; a point tool has only "
+                "point = [x, y, z]"
+            )
+        return ToolSpec(name, TOOL_POINT), _triple(tool, "point", where, source)
+    kind = TOOL_GENERAL if ("gamma" in tool or "b" in tool) else TOOL_FRAME
+    values = []
+    if kind == TOOL_GENERAL:
+        values += [to_rad(_number(tool, "gamma", where, source)), _number(tool, "b", where, source)]
+    values += [
+        to_rad(_number(tool, "alpha", where, source)),
+        _number(tool, "d", where, source),
+        to_rad(_number(tool, "theta", where, source)),
+        _number(tool, "r", where, source),
+    ]
+    return ToolSpec(name, kind), values
+
+
+def _valid_tool_name(name: str) -> bool:
+    return all(c.isascii() and (c.isalnum() or c in "_-") for c in name)
+
+
+def _read_prior(prior: dict, names: tuple[str, ...], to_rad, source: str) -> dict[str, float]:
+    """The [prior] table: class sigmas (length m, angle in the file's unit, gain) and
+    per-parameter sigmas by name; returned in radians and metres."""
+    out = {}
+    for key, value in prior.items():
+        if key in _PRIOR_CLASSES:
+            kind_of = {"length": "length", "angle": "angle", "gain": "gain"}[key]
+        elif key in names:
+            kind = parameter_kind(key)
+            kind_of = (
+                "angle" if kind in ANGLE_KINDS else "length" if kind in LENGTH_KINDS else "gain"
+            )
+        else:
+            close = difflib.get_close_matches(key, list(_PRIOR_CLASSES) + list(names), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(
+                f"{source}: unknown key {key!r} in [prior]{hint}; give length, angle, gain "
+                "or a parameter name"
+            )
+        sigma = _as_float(value, f"[prior].{key}", source)
+        if not sigma > 0:
+            raise ValueError(f"{source}: [prior].{key} = {value} must be positive")
+        out[key] = to_rad(sigma) if kind_of == "angle" else sigma
+    return out
 
 
 def robot_from_dict(doc: dict[str, Any], source: str = "robot") -> Robot:
-    """Build a `Robot` from a parsed robot file (INTERFACE.md section 2).
+    """Build a `Robot` from a parsed robot file (INTERFACE.md sections 2 and 7).
 
     Beta parameters are added where axis j is parallel to axis j-1 in the nominal model
     (Hayati's parameter; for j = 1 the axis before is z0), unless the joint table says
@@ -93,24 +197,12 @@ def robot_from_dict(doc: dict[str, Any], source: str = "robot") -> Robot:
     if not isinstance(gains, bool):
         raise ValueError(f"{source}: gains must be true or false, not {gains!r}")
 
-    base = doc.get("base", {})
-    if not isinstance(base, dict):
-        raise ValueError(f"{source}: [base] must be a table")
-    _check_keys(base, _BASE_KEYS, "[base]", source)
+    base_kind, values = _read_base(_table(doc, "base", source), to_rad, source)
 
     joints = doc.get("joint")
     if not isinstance(joints, list) or not joints:
         raise ValueError(f"{source}: no joints; add one [[joint]] table per joint")
-    tool = doc.get("tool", {})
-    if not isinstance(tool, dict):
-        raise ValueError(f"{source}: [tool] must be a table")
-    _check_keys(tool, _TOOL_KEYS, "[tool]", source)
-
-    values: list[float] = [
-        to_rad(_number(base, "theta", "[base]", source)),
-        _number(base, "r", "[base]", source),
-    ]
-    types, has_beta, ranges = [], [], []
+    types, has_beta, ranges, given = [], [], [], []
     for j, joint in enumerate(joints, start=1):
         where = f"[[joint]] {j}"
         if not isinstance(joint, dict):
@@ -151,9 +243,7 @@ def robot_from_dict(doc: dict[str, Any], source: str = "robot") -> Robot:
             raise ValueError(
                 f"{source}: {where} gives k but gains = false; set gains = true at the top"
             )
-        lo_default, hi_default = (
-            DEFAULT_REVOLUTE_RANGE if jtype == REVOLUTE else DEFAULT_PRISMATIC_RANGE
-        )
+        lo_default, hi_default = default_range(jtype)
         joint_to_unit = to_rad if jtype == REVOLUTE else float
         lo = joint_to_unit(_number(joint, "qmin", where, source)) if "qmin" in joint else lo_default
         hi = joint_to_unit(_number(joint, "qmax", where, source)) if "qmax" in joint else hi_default
@@ -169,48 +259,56 @@ def robot_from_dict(doc: dict[str, Any], source: str = "robot") -> Robot:
         types.append(jtype)
         has_beta.append(beta_on)
         ranges.append((lo, hi))
+        given.append("qmin" in joint or "qmax" in joint)
 
-    general_tool = "gamma" in tool or "b" in tool
-    if general_tool:
-        values += [
-            to_rad(_number(tool, "gamma", "[tool]", source)),
-            _number(tool, "b", "[tool]", source),
+    tool_doc = doc.get("tool", {})
+    if isinstance(tool_doc, list):
+        if not tool_doc:
+            raise ValueError(f"{source}: [[tool]] is empty; give at least one tool")
+        read = [
+            _read_tool(t, f"[[tool]] {i}", to_rad, source, named=True)
+            for i, t in enumerate(tool_doc, start=1)
         ]
-    values += [
-        to_rad(_number(tool, "alpha", "[tool]", source)),
-        _number(tool, "d", "[tool]", source),
-        to_rad(_number(tool, "theta", "[tool]", source)),
-        _number(tool, "r", "[tool]", source),
-    ]
-    for param_name, value, is_length in zip(
-        _names_preview(types, has_beta, gains, general_tool),
-        values,
-        _length_flags(types, has_beta, gains, general_tool),
-        strict=True,
-    ):
-        if is_length and abs(value) > _PLAUSIBLE_LENGTH:
-            frame = int(param_name.lstrip("dbr") or 0)
-            table = (
-                "[base]"
-                if frame == 0
-                else "[tool]"
-                if frame == len(types) + 1
-                else f"[[joint]] {frame}"
-            )
-            raise ValueError(
-                f"{source}: {table} gives the length {param_name} = {value:g} m, beyond "
-                f"{_PLAUSIBLE_LENGTH:g} m; lengths are metres"
-            )
+    elif isinstance(tool_doc, dict):
+        read = [_read_tool(tool_doc, "[tool]", to_rad, source, named=False)]
+    else:
+        raise ValueError(f"{source}: [tool] must be a table (or [[tool]] tables)")
+    tool_names = [spec.name for spec, _ in read]
+    if len(set(tool_names)) != len(tool_names):
+        dup = next(n for n in tool_names if tool_names.count(n) > 1)
+        raise ValueError(f"{source}: tool name {dup!r} appears twice; give each tool its own name")
+    for _, tool_values in read:
+        values += tool_values
+
     structure = RobotStructure(
-        name=name,
         joint_types=tuple(types),
         has_beta=tuple(has_beta),
         gains=gains,
-        general_tool=general_tool,
-        joint_ranges=tuple(ranges),
-        angle_unit=unit,
+        base=base_kind,
+        tools=tuple(spec for spec, _ in read),
     )
-    return Robot(structure, jnp.asarray(np.array(values), dtype=jnp.float64))
+    for param_name, value, is_length in zip(
+        structure.parameter_names, values, structure.length_mask, strict=True
+    ):
+        if is_length and abs(value) > _PLAUSIBLE_LENGTH:
+            raise ValueError(
+                f"{source}: the length {param_name} = {value:g} m is beyond "
+                f"{_PLAUSIBLE_LENGTH:g} m; lengths are metres"
+            )
+    prior = _read_prior(_table(doc, "prior", source), structure.parameter_names, to_rad, source)
+    tables = {}
+    for key in PASSTHROUGH_TABLES:
+        if key in doc:
+            tables[key] = _table(doc, key, source)
+    info = RobotInfo(
+        name=name,
+        angle_unit=unit,
+        joint_ranges=tuple(ranges),
+        ranges_given=tuple(given),
+        prior=prior,
+        tables=tables,
+    )
+    return Robot(structure, jnp.asarray(np.array(values), dtype=jnp.float64), info)
 
 
 def load_robot(path: str | Path) -> Robot:
@@ -235,25 +333,36 @@ def _fmt(value: float) -> str:
 def robot_to_toml(robot: Robot) -> str:
     """The robot as a robot file, angle unit kept, beta and gains written explicitly."""
     s = robot.structure
+    info = robot.info
     values = robot.as_dict()
-    deg = s.angle_unit == "deg"
+    deg = info.angle_unit == "deg"
+
+    def to_unit(v: float) -> float:
+        return math.degrees(v) if deg else v
 
     def angle(name: str) -> str:
-        v = values[name]
-        return _fmt(math.degrees(v) if deg else v)
+        return _fmt(to_unit(values[name]))
 
     def length(name: str) -> str:
         return _fmt(values[name])
 
+    def triple(items) -> str:
+        return "[" + ", ".join(_fmt(v) for v in items) + "]"
+
     lines = [
-        f"name = {_toml_string(s.name)}",
-        f'angle_unit = "{s.angle_unit}"',
+        f"name = {_toml_string(info.name)}",
+        f'angle_unit = "{info.angle_unit}"',
         f"gains = {'true' if s.gains else 'false'}",
         "",
         "[base]",
-        f"theta = {angle('theta0')}",
-        f"r = {length('r0')}",
     ]
+    if s.base == BASE_KK:
+        lines += [f"theta = {angle('theta0')}", f"r = {length('r0')}"]
+    else:
+        lines += [
+            f"xyz = {triple(values[f'base.{k}'] for k in 'xyz')}",
+            f"rpy = {triple(to_unit(values[f'base.{k}']) for k in ('roll', 'pitch', 'yaw'))}",
+        ]
     for j in range(1, s.n_joints + 1):
         jtype = s.joint_types[j - 1]
         lines += ["", "[[joint]]", f'type = "{jtype}"']
@@ -269,21 +378,76 @@ def robot_to_toml(robot: Robot) -> str:
         ]
         if s.gains:
             lines.append(f"k = {_fmt(values[f'k{j}'])}")
-        lo, hi = s.joint_ranges[j - 1]
-        if jtype == REVOLUTE and deg:
-            lo, hi = math.degrees(lo), math.degrees(hi)
-        lines += [f"qmin = {_fmt(lo)}", f"qmax = {_fmt(hi)}"]
+        if info.ranges_given[j - 1]:
+            lo, hi = info.joint_ranges[j - 1]
+            if jtype == REVOLUTE and deg:
+                lo, hi = math.degrees(lo), math.degrees(hi)
+            lines += [f"qmin = {_fmt(lo)}", f"qmax = {_fmt(hi)}"]
     t = s.n_joints + 1
-    lines += ["", "[tool]"]
-    if s.general_tool:
-        lines += [f"gamma = {angle(f'gamma{t}')}", f"b = {length(f'b{t}')}"]
-    lines += [
-        f"alpha = {angle(f'alpha{t}')}",
-        f"d = {length(f'd{t}')}",
-        f"theta = {angle(f'theta{t}')}",
-        f"r = {length(f'r{t}')}",
-    ]
+    for tool in s.tools:
+        suffix = f".{tool.name}" if tool.name else ""
+        lines += ["", "[[tool]]" if tool.name else "[tool]"]
+        if tool.name:
+            lines.append(f"name = {_toml_string(tool.name)}")
+        if tool.kind == TOOL_POINT:
+            lines.append(f"point = {triple(values[f'{k}{t}{suffix}'] for k in 'xyz')}")
+            continue
+        if tool.kind == TOOL_GENERAL:
+            lines += [
+                f"gamma = {angle(f'gamma{t}{suffix}')}",
+                f"b = {length(f'b{t}{suffix}')}",
+            ]
+        lines += [
+            f"alpha = {angle(f'alpha{t}{suffix}')}",
+            f"d = {length(f'd{t}{suffix}')}",
+            f"theta = {angle(f'theta{t}{suffix}')}",
+            f"r = {length(f'r{t}{suffix}')}",
+        ]
+    if info.prior:
+        lines += ["", "[prior]"]
+        for key, sigma in info.prior.items():
+            kind = key if key in _PRIOR_CLASSES else parameter_kind(key)
+            is_angle = kind == "angle" or kind in ANGLE_KINDS
+            lines.append(f"{_toml_key(key)} = {_fmt(to_unit(sigma) if is_angle else sigma)}")
+    for key, table in info.tables.items():
+        lines += ["", *_toml_table(key, table)]
     return "\n".join(lines) + "\n"
+
+
+def _toml_key(key: str) -> str:
+    bare = key and all(c.isascii() and (c.isalnum() or c in "_-") for c in key)
+    return key if bare else _toml_string(key)
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"cannot write the non-finite number {value} to a robot file")
+        return _fmt(value)
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ValueError(f"cannot write {type(value).__name__} {value!r} to a robot file")
+
+
+def _toml_table(name: str, table: dict) -> list[str]:
+    """A table (and its sub-tables) as TOML lines: scalars and arrays first, then each
+    sub-table under its dotted header."""
+    lines = [f"[{name}]"]
+    subtables = []
+    for key, value in table.items():
+        if isinstance(value, dict):
+            subtables.append((key, value))
+        else:
+            lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
+    for key, value in subtables:
+        lines += ["", *_toml_table(f"{name}.{_toml_key(key)}", value)]
+    return lines
 
 
 def _toml_string(text: str) -> str:

@@ -18,15 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._kinematics import chain, point_and_joint_jacobian
-from ._robot import REVOLUTE, Robot, RobotStructure
+from ._robot import Robot, RobotStructure
 
 _PROJECTION_STEPS = 40
 
 
 def random_joints(robot: Robot, n: int, rng: np.random.Generator, margin: float = 0.0):
     """``n`` readings uniform over the joint ranges (shrunk by ``margin`` on each side)."""
-    ranges = np.array(robot.structure.joint_ranges, dtype=np.float64)
-    low, high = ranges[:, 0], ranges[:, 1]
+    low, high = robot.joint_bounds()
     span = high - low
     low, high = low + margin * span, high - margin * span
     return rng.uniform(low, high, size=(n, robot.n_joints))
@@ -43,17 +42,18 @@ def _point_jacobian(structure, params, joints):
     return point_and_joint_jacobian(structure, params, joints.T)
 
 
-def wrap_revolute(structure: RobotStructure, joints):
+def wrap_revolute(structure: RobotStructure, joints, low):
     """Revolute readings moved by whole turns into [qmin, qmin + 2 pi): the same pose, and
-    inside the range whenever any equivalent reading is."""
-    low = jnp.asarray([r[0] for r in structure.joint_ranges])
-    revolute = jnp.asarray([t == REVOLUTE for t in structure.joint_types])
+    inside the range whenever any equivalent reading is (``low``: qmin per joint)."""
+    revolute = jnp.asarray(structure.revolute_mask)
     wrapped = low + jnp.mod(joints - low, 2.0 * jnp.pi)
     return jnp.where(revolute, wrapped, joints)
 
 
 @partial(jax.jit, static_argnums=0, static_argnames="steps")
-def _project_to_planes(structure, params, joints, normals, offsets, steps=_PROJECTION_STEPS):
+def _project_to_planes(
+    structure, params, joints, normals, offsets, low, steps=_PROJECTION_STEPS
+):
     """Pull each configuration onto its plane n_i . P = d_i by minimum-norm Newton steps
     (elementwise over the batch: no per-configuration small matrix products)."""
     n = normals.T  # (3, N)
@@ -67,13 +67,13 @@ def _project_to_planes(structure, params, joints, normals, offsets, steps=_PROJE
         return q - jnp.stack([scale * gj for gj in g], axis=-1), None
 
     joints, _ = jax.lax.scan(step, joints, None, length=steps)
-    joints = wrap_revolute(structure, joints)
+    joints = wrap_revolute(structure, joints, low)
     p = _points(structure, params, joints)
     return joints, jnp.sum(normals * p, axis=-1) - offsets
 
 
 @partial(jax.jit, static_argnums=0, static_argnames="steps")
-def _project_to_points(structure, params, joints, targets, steps=_PROJECTION_STEPS):
+def _project_to_points(structure, params, joints, targets, low, steps=_PROJECTION_STEPS):
     """Pull each configuration's terminal point onto its target by damped pseudo-inverse
     steps q <- q - J^T (J J^T + mu I)^-1 e, the 3x3 solve written out by cofactors."""
     t = targets.T
@@ -100,7 +100,7 @@ def _project_to_points(structure, params, joints, targets, steps=_PROJECTION_STE
         return q - jnp.stack(dq, axis=-1), None
 
     joints, _ = jax.lax.scan(step, joints, None, length=steps)
-    joints = wrap_revolute(structure, joints)
+    joints = wrap_revolute(structure, joints, low)
     err = _points(structure, params, joints) - targets
     return joints, jnp.sqrt(jnp.sum(err**2, axis=-1))
 
@@ -111,8 +111,8 @@ def _bucket(size: int) -> int:
 
 
 def _within_ranges(robot: Robot, joints: np.ndarray) -> np.ndarray:
-    ranges = np.array(robot.structure.joint_ranges)
-    return np.all((joints >= ranges[:, 0]) & (joints <= ranges[:, 1]), axis=1)
+    low, high = robot.joint_bounds()
+    return np.all((joints >= low) & (joints <= high), axis=1)
 
 
 def _draw_until_found(robot: Robot, n: int, project, rng, max_rounds: int):
@@ -164,6 +164,7 @@ def joints_on_planes(
             jnp.asarray(start),
             jnp.asarray(normals[plane_index[idx]]),
             jnp.asarray(offsets[plane_index[idx]] + shifts[idx]),
+            jnp.asarray(robot.joint_bounds()[0]),
         )
         return np.asarray(q), np.abs(np.asarray(gap)) <= tol
 
@@ -195,6 +196,7 @@ def joints_meeting(
             robot.params,
             jnp.asarray(start),
             jnp.asarray(targets[point_ids[idx]]),
+            jnp.asarray(robot.joint_bounds()[0]),
         )
         return np.asarray(q), np.asarray(gap) <= tol
 

@@ -115,6 +115,10 @@ def _reach_each(robot, targets, start, rng):
     from ._sampling import _project_to_points
 
     q, gap = _project_to_points(
-        robot.structure, robot.params, jnp.asarray(start), jnp.asarray(targets)
+        robot.structure,
+        robot.params,
+        jnp.asarray(start),
+        jnp.asarray(targets),
+        jnp.asarray(robot.joint_bounds()[0]),
     )
     return np.asarray(q), np.asarray(gap)

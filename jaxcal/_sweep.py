@@ -310,14 +310,14 @@ def _touch_planes(
     index = jnp.arange(candidates) % normals.shape[0]
     start = _uniform_joints(k1, candidates, low, high, 0.02)
     q, gap = _project_to_planes(
-        structure, params, start, normals[index], offsets[index], steps=_PLANE_STEPS
+        structure, params, start, normals[index], offsets[index], low, steps=_PLANE_STEPS
     )
     ok = (jnp.abs(gap) < _GAP_TOL) & _in_range(q, low, high)
     exact, order, enough = _first_valid(q, ok, n)
     index = index[order]
     shifts = shift_sigma * jax.random.normal(k2, (n,))
     noisy, gap = _project_to_planes(
-        structure, params, exact, normals[index], offsets[index] + shifts, steps=_NUDGE_STEPS
+        structure, params, exact, normals[index], offsets[index] + shifts, low, steps=_NUDGE_STEPS
     )
     enough = enough & jnp.all((jnp.abs(gap) < _GAP_TOL) & _in_range(noisy, low, high))
     return exact, noisy, index, enough
@@ -335,7 +335,7 @@ def _meet_points(
     per = factor * size
     group = jnp.repeat(jnp.arange(n_groups), per)
     start = _uniform_joints(k3, n_groups * per, low, high, 0.02)
-    q, gap = _project_to_points(structure, real, start, centres[group], steps=_POINT_STEPS)
+    q, gap = _project_to_points(structure, real, start, centres[group], low, steps=_POINT_STEPS)
     ok = (gap < _GAP_TOL) & _in_range(q, low, high)
     chosen, _, enough = jax.vmap(lambda qq, oo: _first_valid(qq, oo, size))(
         q.reshape(n_groups, per, -1), ok.reshape(n_groups, per)
@@ -343,7 +343,7 @@ def _meet_points(
     exact = chosen.reshape(n_groups * size, -1)
     labels = jnp.repeat(jnp.arange(n_groups), size)
     moved = centres[labels] + sigma[labels][:, None] * jax.random.normal(k2, (n_groups * size, 3))
-    noisy, gap = _project_to_points(structure, real, exact, moved, steps=_NUDGE_STEPS)
+    noisy, gap = _project_to_points(structure, real, exact, moved, low, steps=_NUDGE_STEPS)
     enough = jnp.all(enough) & jnp.all((gap < _GAP_TOL) & _in_range(noisy, low, high))
     return exact, noisy, labels, enough
 
@@ -684,8 +684,7 @@ def run_chunk(
         keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], padded - count, axis=0)])
     keys = jax.device_put(keys, NamedSharding(mesh, P("trials")))
     s = robot.structure
-    low = jnp.asarray([r[0] for r in s.joint_ranges])
-    high = jnp.asarray([r[1] for r in s.joint_ranges])
+    low, high = (jnp.asarray(b) for b in robot.joint_bounds())
     out = _run_chunk(
         setup,
         s,

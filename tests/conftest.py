@@ -97,7 +97,7 @@ def perturbed(robot: jaxcal.Robot, seed: int, scale: float = 1.0) -> jaxcal.Robo
 def random_joints(robot: jaxcal.Robot, n_configs: int, seed: int) -> np.ndarray:
     """Configurations drawn uniformly in the robot's joint ranges, (n_configs, n)."""
     rng = np.random.default_rng(seed)
-    lo, hi = np.array(robot.structure.joint_ranges).T
+    lo, hi = np.array(robot.joint_ranges).T
     return rng.uniform(lo, hi, size=(n_configs, robot.n_joints))
 
 

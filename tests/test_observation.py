@@ -57,7 +57,7 @@ def make_term(method, robot, q, measured_by):
 
 def joints_in_range(robot, unit):
     """Map draws in [0, 1] onto the robot's joint ranges."""
-    lo, hi = np.array(robot.structure.joint_ranges).T
+    lo, hi = np.array(robot.joint_ranges).T
     return lo + unit * (hi - lo)
 
 

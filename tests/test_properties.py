@@ -362,16 +362,16 @@ def expected_structure(doc: dict):
 def assert_same_robot(a: jaxcal.Robot, b: jaxcal.Robot) -> None:
     sa, sb = a.structure, b.structure
     assert a.parameter_names == b.parameter_names
-    assert (sa.name, sa.joint_types, sa.has_beta, sa.gains, sa.general_tool, sa.angle_unit) == (
-        sb.name,
+    assert (a.name, sa.joint_types, sa.has_beta, sa.gains, sa.general_tool, a.angle_unit) == (
+        b.name,
         sb.joint_types,
         sb.has_beta,
         sb.gains,
         sb.general_tool,
-        sb.angle_unit,
+        b.angle_unit,
     )
     np.testing.assert_allclose(np.asarray(a.params), np.asarray(b.params), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(sa.joint_ranges, sb.joint_ranges, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(a.joint_ranges, b.joint_ranges, rtol=1e-12, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- 1. robot files
@@ -384,7 +384,7 @@ def test_valid_robot_files_load_and_round_trip(doc, newline, work):
     robot = jaxcal.robot_from_dict(doc)
     types, has_beta, gains, general, unit, names = expected_structure(doc)
     s = robot.structure
-    assert (s.joint_types, s.has_beta, s.gains, s.general_tool, s.angle_unit) == (
+    assert (s.joint_types, s.has_beta, s.gains, s.general_tool, robot.angle_unit) == (
         types,
         has_beta,
         gains,
@@ -393,7 +393,7 @@ def test_valid_robot_files_load_and_round_trip(doc, newline, work):
     )
     assert robot.parameter_names == names
     assert np.all(np.isfinite(np.asarray(robot.params)))
-    assert all(lo < hi for lo, hi in s.joint_ranges)
+    assert all(lo < hi for lo, hi in robot.joint_ranges)
     # The file (LF or CRLF) reads as the parsed document does.
     path = fresh_dir(work) / "robot.toml"
     path.write_bytes(toml_document(doc, newline).encode("utf-8"))
@@ -1380,7 +1380,7 @@ def test_noise_free_calibration_report_has_no_nan(doc):
     rng = np.random.default_rng(0)
     errors = 1e-3 * rng.normal(size=robot.structure.n_params)
     real = robot.with_params(np.asarray(robot.params) + errors)
-    low, high = np.array(robot.structure.joint_ranges).T
+    low, high = np.array(robot.joint_ranges).T
     # As many configurations as the structural analysis uses: its compile is shared.
     joints = rng.uniform(low, high, size=(analysis_configs(robot), robot.n_joints))
     term = jaxcal.position_term(robot, joints, np.asarray(jaxcal.terminal_point(real, joints)))

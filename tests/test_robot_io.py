@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import tomllib
 
@@ -16,9 +15,9 @@ import jaxcal
 def assert_same_robot(a: jaxcal.Robot, b: jaxcal.Robot, atol: float = 1e-15) -> None:
     """Same structure, and parameters and joint ranges equal up to the last bit or two (a
     degree file's radians -> degrees -> radians can move a value by an ulp)."""
-    sa, sb = a.structure, b.structure
-    assert dataclasses.replace(sa, joint_ranges=sb.joint_ranges) == sb
-    np.testing.assert_allclose(sa.joint_ranges, sb.joint_ranges, rtol=0, atol=atol)
+    assert a.structure == b.structure
+    assert (a.name, a.angle_unit) == (b.name, b.angle_unit)
+    np.testing.assert_allclose(a.joint_ranges, b.joint_ranges, rtol=0, atol=atol)
     assert a.parameter_names == b.parameter_names
     np.testing.assert_allclose(np.asarray(a.params), np.asarray(b.params), rtol=0, atol=atol)
 
@@ -38,7 +37,7 @@ def test_round_trip_through_text(zoo, perturb):
         text = jaxcal.robot_to_toml(robot)
         again = jaxcal.robot_from_dict(tomllib.loads(text))
         assert_same_robot(again, robot)
-        if robot.structure.angle_unit == "rad":
+        if robot.angle_unit == "rad":
             # No unit conversion: the text read back writes the same text, bit for bit.
             assert jaxcal.robot_to_toml(again) == text
             np.testing.assert_array_equal(again.params, robot.params)
@@ -48,7 +47,7 @@ def test_written_file_is_explicit(zoo):
     """A calibrated robot is written with its unit kept and beta and gains explicit."""
     doc = tomllib.loads(jaxcal.robot_to_toml(zoo))
     s = zoo.structure
-    assert doc["angle_unit"] == s.angle_unit
+    assert doc["angle_unit"] == zoo.angle_unit
     assert doc["gains"] is s.gains
     assert len(doc["joint"]) == s.n_joints
     for j, joint in enumerate(doc["joint"]):
@@ -69,9 +68,9 @@ def test_file_values_by_hand(puma):
     assert v["d3"] == 0.4318 and v["r3"] == 0.15005 and v["d4"] == 0.0203
     assert v["beta3"] == 0.0
     assert v["d7"] == 0.05 and v["r7"] == 0.12
-    lo, hi = puma.structure.joint_ranges[1]
+    lo, hi = puma.joint_ranges[1]
     assert lo == pytest.approx(math.radians(-225.0)) and hi == pytest.approx(math.radians(45.0))
-    assert puma.structure.angle_unit == "deg"
+    assert puma.angle_unit == "deg"
 
 
 # Angle-valued keys of each table; qmin, qmax are angles for revolute joints only.
@@ -95,12 +94,12 @@ def test_degree_and_radian_files_agree(configs_dir, name, tmp_path):
     doc = tomllib.loads((configs_dir / f"{name}.toml").read_text())
     deg = jaxcal.robot_from_dict(doc)
     rad = jaxcal.robot_from_dict(_to_radians(doc))
-    assert rad.structure.angle_unit == "rad" and deg.structure.angle_unit == "deg"
+    assert rad.angle_unit == "rad" and deg.angle_unit == "deg"
     assert rad.parameter_names == deg.parameter_names
     assert rad.structure.has_beta == deg.structure.has_beta
     np.testing.assert_allclose(rad.params, deg.params, rtol=0, atol=1e-15)
     np.testing.assert_allclose(
-        rad.structure.joint_ranges, deg.structure.joint_ranges, rtol=0, atol=1e-15
+        rad.joint_ranges, deg.joint_ranges, rtol=0, atol=1e-15
     )
     # The radian robot written and read back keeps radians.
     path = tmp_path / "rad.toml"
