@@ -1,15 +1,17 @@
 """The calibration pipeline: structural identifiability, then identification, then a report.
 
 1. The identifiable parameters are those of the *method*, found from W at random
-   configurations that satisfy the method's constraint for the nominal robot (eq. 5, [15]); the
-   same structural set is used during the solve, not the numerical rank of the data at the
-   current iterate (near convergence the data's W becomes exactly rank-deficient in the
-   directions the method cannot see).
-2. Gauss-Newton or Levenberg-Marquardt over the identifiable parameters only (the others stay
-   at their nominal values; the identified base parameters absorb them through the regrouping
-   relations).
-3. Residual RMS before and after, parameter standard deviations from sigma^2 (W_b^T W_b)^-1 with
-   sigma^2 = |r|^2 / (m - b), and the calibrated robot.
+   configurations that satisfy the method's constraint for the nominal robot (eq. 5, [15]),
+   among the free parameters (`_priors.fixed_names`); the same structural set is used during
+   the solve, not the numerical rank of the data at the current iterate (near convergence
+   the data's W becomes exactly rank-deficient in the directions the method cannot see).
+2. Gauss-Newton or Levenberg-Marquardt over the identifiable parameters only
+   (`_problem.solve_base`; the others stay at their nominal values, and the identified base
+   parameters absorb them through the regrouping relations), with prior rows for a maximum a
+   posteriori estimate when a prior is given (INTERFACE.md section 8).
+3. Residual RMS before and after, parameter standard deviations (sigma^2 (W_b^T W_b)^-1 with
+   sigma^2 = |r|^2 / (m - b), or the posterior covariance with a known or estimated noise),
+   a plausibility check of the changes, and the calibrated robot.
 """
 
 from __future__ import annotations
@@ -23,75 +25,38 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
-from ._measurements import (
-    PLANE,
-    POINT,
-    POSE,
-    POSITION,
-    Problem,
-    Term,
-    abc_from_plane,
-    plane_geometry,
-    plane_term,
-    point_term,
-    pose_term,
-    position_term,
-)
+from ._measurements import PLANE, Term, configuration_sizes
+from ._methods import plane_starts, synthetic_term
 from ._observation import observation_matrix
-from ._observation import residuals as residuals_of
+from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors
+from ._problem import Prior, Problem, solve_base
 from ._robot import Robot
-from ._sampling import (
-    joints_meeting,
-    joints_on_planes,
-    random_joints,
-    reachable_points,
-    terminal_points,
-)
-from ._solvers import (
-    CONVERGED,
-    SOLVERS,
-    STATUS_MESSAGES,
-    STATUS_NAMES,
-    SolverOptions,
-    parameter_covariance,
-)
+from ._runtime import require_x64
+from ._solvers import CONVERGED, SOLVERS, STATUS_MESSAGES, STATUS_NAMES, SolverOptions
 
-POINT_GROUP_SIZE = 4
+IMPLAUSIBLE = "implausible"
+LOSSES = ("linear", "huber", "cauchy")
+# Robust scale and tuning constants (95% efficiency at Gaussian noise).
+_MAD_TO_SIGMA = 1.4826
+_HUBER_C = 1.345
+_CAUCHY_C = 2.3849
+_IRLS_MAX_ROUNDS = 20
+# Weak data: an identifiable parameter whose column in the data's own W is within this sine of
+# the span of the others (columns scaled to unit norm), or a condition number beyond
+# WEAK_CONDITION, is not excited by the data.
+WEAK_SINE = 1e-4
+WEAK_CONDITION = 1e6
+# After the solve, estimates with a relative standard deviation above this are flagged.
+FLAG_RELATIVE_STD = 0.5
+# Empirical-Bayes noise estimate with a prior and no --noise: at most this many solves, until
+# the estimate moves by less than NOISE_TOL (relative).
+_NOISE_ROUNDS = 12
+_NOISE_TOL = 0.01
 
 
 def analysis_configs(robot: Robot) -> int:
     """Default number of random configurations for a rank analysis: ample rows."""
     return max(60, 2 * (robot.structure.n_params + 6))
-
-
-def synthetic_term(robot: Robot, like: Term, n_configs: int, rng: np.random.Generator) -> Term:
-    """A term of the same method and planes as ``like``, at random configurations that satisfy
-    the method's constraint for ``robot`` (planes truly touched, groups truly meeting)."""
-    # Weights do not change the rank; keep the term's overall weight for the conditioning.
-    weight = float(np.mean(np.asarray(like.weight)))
-    if like.method in (POSITION, POSE):
-        joints = random_joints(robot, n_configs, rng)
-        rows = like.rows_per_config
-        targets = np.zeros((n_configs, rows))
-        make = position_term if like.method == POSITION else pose_term
-        return make(robot, joints, targets, weight)
-    if like.method == PLANE:
-        planes = np.asarray(like.planes)
-        plane_index = np.arange(n_configs) % like.n_labels
-        joints = joints_on_planes(robot, planes[:, :3], planes[:, 3], n_configs, rng, plane_index)
-        return dataclasses.replace(
-            like,
-            joints=jnp.asarray(joints),
-            targets=jnp.zeros((n_configs, 0)),
-            labels=jnp.asarray(plane_index, dtype=jnp.int32),
-            weight=jnp.full(n_configs, weight),
-        )
-    if like.method == POINT:
-        n_groups = max(3, n_configs // POINT_GROUP_SIZE)
-        targets = reachable_points(robot, n_groups, rng)
-        joints, ids = joints_meeting(robot, targets, POINT_GROUP_SIZE, rng)
-        return point_term(robot, joints, ids, weight)
-    raise ValueError(f"unknown method {like.method!r}")
 
 
 def structural_identifiability(
@@ -100,12 +65,16 @@ def structural_identifiability(
     n_configs: int | None = None,
     seed: int = 0,
     prefer=None,
+    fixed=(),
 ) -> Identifiability:
-    """Identifiable parameters of the problem's methods (not of its particular data).
+    """Identifiable parameters of the problem's methods (not of its particular data), chosen
+    among the names not in ``fixed``.
 
     W is built from synthetic terms mirroring each of the problem's terms (same method, same
-    planes and charts) at ``n_configs`` random constraint-satisfying configurations each.
+    planes and charts, same tools, same known distances) at ``n_configs`` random
+    constraint-satisfying configurations each.
     """
+    require_x64("structural_identifiability")
     rng = np.random.default_rng(seed)
     n_configs = n_configs or analysis_configs(robot)
     synthetic = Problem(
@@ -114,19 +83,9 @@ def structural_identifiability(
     # The unknowns start from the problem's own reference planes, so charts and names agree.
     x = synthetic.initial_vector(robot)
     w = observation_matrix(synthetic, x)
-    return identify_base_parameters(np.asarray(w), synthetic.parameter_names, prefer=prefer)
-
-
-@partial(jax.jit, static_argnames=("kept", "solver"))
-def _solve_problem(problem: Problem, x_full: jax.Array, options: SolverOptions, kept, solver):
-    kept_idx = jnp.asarray(kept)
-
-    def residual_fn(x_kept, args):
-        prob, base = args
-        return prob.residuals(base.at[kept_idx].set(x_kept))
-
-    solution = SOLVERS[solver](residual_fn, x_full[kept_idx], (problem, x_full), options)
-    return solution
+    return identify_base_parameters(
+        np.asarray(w), synthetic.parameter_names, prefer=prefer, fixed=fixed
+    )
 
 
 def _unit_column_sines(w: jax.Array):
@@ -148,26 +107,31 @@ def _unit_column_sines(w: jax.Array):
 def _check_and_solve(problem: Problem, x0: jax.Array, options, kept, solver, check: bool):
     """One compiled call: the data's excitation at the start (when ``check``), then the solve.
 
-    The excitation is the rank structure of the data's own W over the identifiable columns,
-    at the nominal robot (see `_check_excitation`).
+    The excitation is the rank structure of the data's own W (data rows only) over the
+    identifiable columns, at the nominal robot (see `_check_excitation`).
     """
     excitation = None
     if check:
-        w = jax.jacfwd(problem.residuals)(x0)[:, jnp.asarray(kept)]
+        w = jax.jacfwd(problem.data_residuals)(x0)[:, jnp.asarray(kept)]
         excitation = _unit_column_sines(w)
-    return excitation, _solve_problem(problem, x0, options, kept, solver)
+    return excitation, solve_base(problem.restrict(kept, x0), options, solver)
 
 
-@partial(jax.jit, static_argnames=("kept", "dof_used", "robust"))
-def _finish(problem: Problem, solution, x0: jax.Array, kept, dof_used: int, robust: bool):
-    """Covariance, singular values of the scaled final Jacobian, and the final residuals of
-    the unweighted-by-loss problem (the solve's own residuals when the loss is linear)."""
-    cov, sigma2 = parameter_covariance(solution, dof_used)
-    r = jnp.linalg.qr(solution.jacobian / solution.scale, mode="r")
+_solve_jit = jax.jit(solve_base, static_argnames=("solver",))
+
+
+@partial(jax.jit, static_argnames=("kept",))
+def _finish(problem: Problem, solution, x0: jax.Array, kept):
+    """(J^T J)^-1 of the scaled final Jacobian, its singular values, the final unknowns and
+    the final data rows (weighted)."""
+    b = solution.x.shape[0]
+    scaled = solution.jacobian / solution.scale
+    r = jnp.linalg.qr(scaled, mode="r")
     singular = jnp.linalg.svd(r, compute_uv=False)
+    r_inv = jax.scipy.linalg.solve_triangular(r, jnp.eye(b, dtype=r.dtype), lower=False)
+    cov_unit = (r_inv @ r_inv.T) / jnp.outer(solution.scale, solution.scale)
     x_final = x0.at[jnp.asarray(kept)].set(solution.x)
-    final = problem.residuals(x_final) if robust else solution.residuals
-    return cov, sigma2, singular, x_final, final
+    return cov_unit, singular, x_final, problem.data_residuals(x_final)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,12 +140,20 @@ class CalibrationResult:
 
     Attributes:
         robot: the calibrated robot (identified base parameters; the others at nominal).
-        problem: the data terms; x: the final stacked unknowns (planes, robot).
+        nominal: the robot it started from.
+        problem: the data terms (weights as the solver saw them); x: the final stacked unknowns
+            (planes, robot); x_initial: their start.
         identifiability: the structural analysis that chose the unknowns.
-        status: 'converged', 'stalled', 'diverged' or 'max_iterations'; message: in words.
-        iterations, rms_before, rms_after: residual RMS over all rows (metres for position,
-            plane and point rows).
-        std: standard deviation per identified name; sigma: residual standard deviation.
+        status: 'converged', 'stalled', 'diverged', 'max_iterations' or 'implausible';
+            solver_status: what the solver said; message: in words.
+        iterations, rms_before, rms_after: residual RMS over all data rows, in the data's
+            units (metres for position, plane, point and distance rows).
+        std: (posterior) standard deviation per identified name; covariance: their matrix.
+        sigma: the residual standard deviation (estimated) or the noise given.
+        noise, noise_source: the measurement noise the weights used, and "given",
+            "estimated" (with a prior) or "residuals" (no prior: sigma from the fit).
+        prior: identified name -> prior sigma; implausible: the parameters moved beyond their
+            plausibility bound (name, change, bound).
         solver: 'lm' or 'gn'.
     """
 
@@ -203,6 +175,14 @@ class CalibrationResult:
     loss: str = "linear"
     downweighted: tuple = ()
     excitation: dict | None = None
+    solver_status: str = ""
+    covariance: np.ndarray | None = None
+    noise: float | None = None
+    noise_source: str = "residuals"
+    prior: dict = dataclasses.field(default_factory=dict)
+    implausible: tuple = ()
+    plausibility: Plausibility | None = None
+    row_scale: float = 1.0
 
     @property
     def converged(self) -> bool:
@@ -216,24 +196,73 @@ class CalibrationResult:
         for term, u in zip(self.problem.terms, unknowns, strict=True):
             if term.method != PLANE:
                 continue
-            normals, offsets = plane_geometry(term, u)
-            for p, plane_id in enumerate(term.label_ids):
-                abc = abc_from_plane(normals[p], offsets[p])
+            for plane_id, plane, known in term.planes_at(u):
+                out.append(plane.to_json(plane_id, known))
+        return out
+
+    def anchors(self) -> list[dict]:
+        out = []
+        unknowns, _ = self.problem.split(jnp.asarray(self.x))
+        for term, u in zip(self.problem.terms, unknowns, strict=True):
+            if term.method == "distance":
+                a = np.asarray(term.anchor if term.anchor_known else u)
                 out.append(
                     {
-                        "id": plane_id,
-                        "a": abc[0] if abc else None,
-                        "b": abc[1] if abc else None,
-                        "c": abc[2] if abc else None,
-                        "normal": [float(v) for v in normals[p]],
-                        "offset": float(offsets[p]),
-                        "known": term.charts[p] == "known",
+                        "x": float(a[0]),
+                        "y": float(a[1]),
+                        "z": float(a[2]),
+                        "offset": float(a[3]),
+                        "known": term.anchor_known,
                     }
                 )
         return out
 
+    def configuration_residuals(self) -> dict:
+        """Per configuration, the size of its residual before and after (data units)."""
+        out = {k: [] for k in ("term", "method", "configuration", "label", "tool")}
+        out.update(before=[], after=[])
+        orientation = {"orientation_before": [], "orientation_after": []}
+        names = self.robot.structure.tool_names
+        before_u, before_p = self.problem.split(jnp.asarray(self.x_initial))
+        after_u, after_p = self.problem.split(jnp.asarray(self.x))
+        structure = self.robot.structure
+        for t, term in enumerate(self.problem.terms):
+            size0, rot0 = configuration_sizes(structure, before_p, before_u[t], term)
+            size1, rot1 = configuration_sizes(structure, after_p, after_u[t], term)
+            labels = np.asarray(term.labels)
+            tools = np.asarray(term.tools)
+            for i in range(term.n_configs):
+                out["term"].append(t)
+                out["method"].append(term.method)
+                out["configuration"].append(i)
+                out["label"].append(
+                    int(term.label_ids[labels[i]]) if term.method in (PLANE, "point") else None
+                )
+                out["tool"].append(names[int(tools[i])] or None)
+            out["before"] += [float(v) for v in np.asarray(size0)]
+            out["after"] += [float(v) for v in np.asarray(size1)]
+            if rot0 is not None:
+                orientation["orientation_before"] += [float(v) for v in np.asarray(rot0)]
+                orientation["orientation_after"] += [float(v) for v in np.asarray(rot1)]
+            else:
+                orientation["orientation_before"] += [None] * term.n_configs
+                orientation["orientation_after"] += [None] * term.n_configs
+        if any(v is not None for v in orientation["orientation_after"]):
+            out.update(orientation)
+        return out
+
+    def correlation(self) -> dict | None:
+        if self.covariance is None:
+            return None
+        cov = np.asarray(self.covariance)
+        d = np.sqrt(np.maximum(np.diagonal(cov), 0.0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov / np.outer(d, d)
+        names = [n for n in self.std]
+        return {"names": names, "matrix": [[float(v) for v in row] for row in corr]}
+
     def report(self, method: str) -> dict:
-        """The JSON report of INTERFACE.md section 5."""
+        """The JSON report of INTERFACE.md sections 5 and 8."""
         names = self.problem.parameter_names
         index = {n: i for i, n in enumerate(names)}
         identified = {}
@@ -241,34 +270,52 @@ class CalibrationResult:
             estimate = float(self.x[index[name]])
             std = self.std.get(name, float("nan"))
             relative = 100.0 * std / abs(estimate) if estimate != 0 else None
-            identified[name] = {
+            entry = {
                 "nominal": float(self.x_initial[index[name]]),
                 "estimate": estimate,
                 "std": std,
                 "relative_std_percent": relative,
             }
+            if name in self.prior:
+                sigma = self.prior[name]
+                entry["prior_std"] = sigma
+                entry["data_share"] = float(1.0 - (std / sigma) ** 2)
+            identified[name] = entry
+        tools = self.robot.structure.tool_names
         return {
             "method": method,
             "solver": self.solver,
             "status": self.status,
+            "solver_status": self.solver_status,
             "message": self.message,
             "iterations": self.iterations,
             "rms_before": self.rms_before,
             "rms_after": self.rms_after,
             "sigma": self.sigma,
-            "n_rows": self.problem.n_rows,
+            "noise": self.noise,
+            "noise_source": self.noise_source,
+            "n_rows": self.problem.n_data_rows,
+            "n_prior_rows": self.problem.n_rows - self.problem.n_data_rows,
             "n_configs": sum(t.n_configs for t in self.problem.terms),
             "rank": self.identifiability.rank,
             "condition_number": self.condition_number,
             "units": "angles in radians, lengths in metres, gains dimensionless",
             "identified": identified,
-            "non_identifiable": list(n for n in self.identifiability.non_identifiable),
+            "non_identifiable": list(self.identifiability.non_identifiable),
+            "fixed": list(self.identifiability.fixed),
             "regrouping": self.identifiability.regrouping,
             "planes": self.planes(),
+            "anchors": self.anchors(),
+            "tools": [t for t in tools if t] if any(tools) else [],
+            "prior": dict(self.prior),
+            "plausibility": self.plausibility.to_json() if self.plausibility else None,
+            "implausible": [dict(e) for e in self.implausible],
             "loss": self.loss,
             "downweighted": list(self.downweighted),
             "data_excitation": self.excitation,
             "flagged": self.flagged(),
+            "correlation": self.correlation(),
+            "residuals": self.configuration_residuals(),
         }
 
     def flagged(self) -> list[str]:
@@ -283,24 +330,9 @@ class CalibrationResult:
         return out
 
 
-LOSSES = ("linear", "huber", "cauchy")
-# Robust scale and tuning constants (95% efficiency at Gaussian noise).
-_MAD_TO_SIGMA = 1.4826
-_HUBER_C = 1.345
-_CAUCHY_C = 2.3849
-_IRLS_MAX_ROUNDS = 20
-# Weak data: an identifiable parameter whose column in the data's own W is within this sine of
-# the span of the others (columns scaled to unit norm), or a condition number beyond
-# WEAK_CONDITION, is not excited by the data.
-WEAK_SINE = 1e-4
-WEAK_CONDITION = 1e6
-# After the solve, estimates with a relative standard deviation above this are flagged.
-FLAG_RELATIVE_STD = 0.5
-
-
 def data_excitation(problem: Problem, x: jax.Array, kept) -> Identifiability:
-    """Rank analysis of the data's own W at ``x``, over the identifiable columns only."""
-    w = np.asarray(observation_matrix(problem, x))[:, list(kept)]
+    """Rank analysis of the data's own W at ``x`` (data rows), over the identifiable columns."""
+    w = np.asarray(jax.jit(jax.jacfwd(problem.data_residuals))(jnp.asarray(x)))[:, list(kept)]
     names = [problem.parameter_names[i] for i in kept]
     return identify_base_parameters(w, tuple(names), rank_tol=WEAK_SINE)
 
@@ -323,8 +355,8 @@ def _check_excitation(problem: Problem, x0, kept, fast=None) -> dict:
         raise ValueError(
             f"weak data: the configurations do not excite {details}; condition number "
             f"{excitation.condition_number:.3g} (limit {WEAK_CONDITION:g}). Spread the "
-            "configurations over the workspace and add more, or pass --allow-weak-data "
-            "(allow_weak_data=True) to go on"
+            "configurations over the workspace and add more, give a prior (--prior), fix "
+            "parameters (--fix), or pass --allow-weak-data (allow_weak_data=True) to go on"
         )
     return {
         "condition_number": excitation.condition_number,
@@ -337,7 +369,8 @@ def _robust_weights(problem: Problem, residuals: np.ndarray, base_weights, loss:
     (residual rows divided by the term's own weights first)."""
     out, cursor = [], 0
     for term, base in zip(problem.terms, base_weights, strict=True):
-        rows = residuals[cursor : cursor + term.n_rows].reshape(term.n_configs, -1)
+        rows = residuals[cursor : cursor + term.n_configs * term.rows_per_config]
+        rows = rows.reshape(term.n_configs, -1)
         cursor += term.n_rows
         size = np.linalg.norm(rows, axis=1) / np.maximum(np.asarray(base), 1e-300)
         scale = max(_MAD_TO_SIGMA * float(np.median(size)), 1e-12)
@@ -351,6 +384,12 @@ def _robust_weights(problem: Problem, residuals: np.ndarray, base_weights, loss:
     return out
 
 
+def _scaled(problem: Problem, weights, factor: float) -> Problem:
+    return problem.with_terms(
+        t.with_weight(np.asarray(w) * factor) for t, w in zip(problem.terms, weights, strict=True)
+    )
+
+
 def calibrate(
     robot: Robot,
     terms: Term | list[Term] | tuple[Term, ...],
@@ -361,11 +400,17 @@ def calibrate(
     seed: int = 0,
     loss: str = "linear",
     allow_weak_data: bool = False,
+    free=None,
+    fix=None,
+    prior: PriorSpec | dict | None = None,
+    noise: float | None = None,
+    plausible: Plausibility | None = None,
 ) -> CalibrationResult:
-    """Identify the robot's base parameters (and unknown planes) from data terms.
+    """Identify the robot's base parameters (and unknown planes, anchors) from data terms.
 
     Args:
-        robot: the nominal robot (the starting point).
+        robot: the nominal robot (the starting point; its file's ``[prior]`` is used unless
+            ``prior`` replaces entries of it).
         terms: data, one `Term` per method block (see `position_term`, `plane_term`, ...).
         solver: ``"lm"`` (Levenberg-Marquardt) or ``"gn"`` (Gauss-Newton).
         options: termination settings.
@@ -377,27 +422,50 @@ def calibrate(
             against the term's robust scale (1.4826 x median), so a few bad touches cannot
             pull the estimate; the down-weighted configurations are reported.
         allow_weak_data: solve even when the data do not excite every identifiable parameter
-            (otherwise a ValueError names them).
+            (otherwise a ValueError names them). Not checked with a prior.
+        free, fix: patterns of the parameters that may move / stay (see `_priors`).
+        prior: a `PriorSpec` (or {name or class: sigma}): the maximum a posteriori estimate.
+        noise: standard deviation of one measurement row (m; rad for orientation rows);
+            without it, estimated from the residuals.
+        plausible: bounds on the parameter changes (default `Plausibility()`; its
+            ``enabled=False`` turns the check off).
     Raises:
-        ValueError: for an unknown solver or loss, too few measurements for the unknowns, or
-            weak data.
+        ValueError: for an unknown solver or loss, bad patterns, too few measurements for the
+            unknowns, or weak data.
     """
+    require_x64("calibrate")
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; use 'lm' or 'gn'")
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}; use {', '.join(LOSSES)}")
+    if noise is not None and not (math.isfinite(noise) and noise > 0):
+        raise ValueError(f"noise {noise} must be a positive number (m)")
     if isinstance(terms, Term):
         terms = (terms,)
     problem = Problem(robot.structure, tuple(terms))
-    if identifiability is None:
-        identifiability = structural_identifiability(robot, problem, seed=seed, prefer=prefer)
     names = problem.parameter_names
+    fixed = fixed_names(names, robot.parameter_names, free, fix)
+    if identifiability is None:
+        identifiability = structural_identifiability(
+            robot, problem, seed=seed, prefer=prefer, fixed=fixed
+        )
     if tuple(identifiability.parameters) != tuple(names):
         raise ValueError("the identifiability analysis is for another problem's parameters")
     kept = tuple(int(i) for i in np.flatnonzero(identifiability.kept_mask))
-    m, b = problem.n_rows, len(kept)
+    if not kept:
+        raise ValueError("nothing to identify: every free parameter is fixed or non-identifiable")
+    kept_names = [names[i] for i in kept]
+
+    spec = PriorSpec.from_table(robot.info.prior)
+    if isinstance(prior, dict):
+        prior = PriorSpec.from_table(prior)
+    spec = spec.merged(prior)
+    sigmas = spec.sigmas(robot.structure)
+    prior_kept = {n: sigmas[n] for n in kept_names if n in sigmas}
+
+    m, b = problem.n_data_rows, len(kept)
     dof = m - b - problem.dof_used
-    if dof <= 0:
+    if dof <= 0 and not prior_kept:
         per_config = max(t.rows_per_config for t in problem.terms)
         need = math.ceil((b + problem.dof_used + 1) / per_config)
         raise ValueError(
@@ -407,74 +475,149 @@ def calibrate(
         )
     x0 = problem.initial_vector(robot)
     options = options or SolverOptions()
-    fast, solution = _check_and_solve(problem, x0, options, kept, solver, not allow_weak_data)
+    base_weights = [np.asarray(t.weight) for t in problem.terms]
+
+    if prior_kept:
+        center, inv_sigma, mask = prior_vectors(names, prior_kept, np.asarray(x0))
+        prior_rows = Prior(jnp.asarray(center), jnp.asarray(inv_sigma), mask)
+    else:
+        prior_rows = None
+
+    # Row scale 1 / noise: with a prior the data rows must be in units of their noise (the
+    # MAP objective); with a given noise too, so the covariance is the posterior one.
+    noise_source = "given" if noise is not None else ("estimated" if prior_kept else "residuals")
+    row_scale = 1.0 / noise if noise is not None else 1.0
+    check = not allow_weak_data and not prior_kept
+    solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
+    fast, solution = _check_and_solve(solved, x0, options, kept, solver, check)
     # Refuse weak data before anything else is read back (the solve runs meanwhile).
-    excitation = None if allow_weak_data else _check_excitation(problem, x0, kept, fast)
-    cost_initial = float(solution.cost_initial)
+    excitation = _check_excitation(solved, x0, kept, fast) if check else None
     iterations = int(solution.iterations)
+    data0 = np.asarray(jax.jit(Problem.data_residuals)(problem, x0))
+    rms_before = float(np.sqrt(np.mean(data0**2)))
+
+    if prior_kept and noise is None:
+        # Empirical Bayes: the noise that makes the data rows' mean square, over their
+        # effective degrees of freedom, equal 1; started from the nominal robot's RMS (a
+        # strong prior first), so the iteration approaches its fixed point from above.
+        estimate = max(rms_before, 1e-12)
+        for _ in range(_NOISE_ROUNDS):
+            row_scale = 1.0 / estimate
+            solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
+            solution = _solve_jit(solved.restrict(kept, x0), options, solver, solution.x)
+            iterations += int(solution.iterations)
+            cov_unit, _, x_now, rows = jax.device_get(_finish(solved, solution, x0, kept))
+            variance = np.diagonal(cov_unit)
+            shares = [
+                1.0 - variance[k] / prior_kept[n] ** 2
+                for k, n in enumerate(kept_names)
+                if n in prior_kept
+            ]
+            effective = m - problem.dof_used - (b - len(prior_kept)) - sum(shares)
+            new = float(np.sqrt(np.sum((rows / row_scale) ** 2) / max(effective, 1.0)))
+            converged_noise = abs(new / estimate - 1.0) < _NOISE_TOL
+            estimate = max(new, 1e-12)
+            if converged_noise:
+                break
+        row_scale = 1.0 / estimate
+        solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
+        solution = _solve_jit(solved.restrict(kept, x0), options, solver, solution.x)
+        iterations += int(solution.iterations)
+
+    downweighted = []
     robust_weights = None
-    problem_solved = problem
     if loss != "linear":
-        base_weights = [np.asarray(t.weight) for t in problem.terms]
-        kept_idx = jnp.asarray(kept)
         for _ in range(_IRLS_MAX_ROUNDS):
-            x_now = jnp.asarray(x0).at[kept_idx].set(solution.x)
-            residuals = np.asarray(residuals_of(problem, x_now))
-            new = _robust_weights(problem, residuals, base_weights, loss)
+            x_now = jnp.asarray(x0).at[jnp.asarray(kept)].set(solution.x)
+            rows = np.asarray(jax.jit(Problem.data_residuals)(problem, x_now))
+            new = _robust_weights(problem, rows, base_weights, loss)
             if (
                 robust_weights is not None
                 and max(
-                    float(np.max(np.abs(a - b))) for a, b in zip(new, robust_weights, strict=True)
+                    float(np.max(np.abs(a - c))) for a, c in zip(new, robust_weights, strict=True)
                 )
                 < 1e-4
             ):
                 break
             robust_weights = new
-            problem_solved = Problem(
-                problem.structure,
-                tuple(
-                    t.with_weight(base * np.sqrt(w))
-                    for t, base, w in zip(problem.terms, base_weights, robust_weights, strict=True)
-                ),
-            )
-            solution = _solve_problem(problem_solved, x_now, options, kept, solver)
+            weights = [
+                base * np.sqrt(w) for base, w in zip(base_weights, robust_weights, strict=True)
+            ]
+            solved = _scaled(problem, weights, row_scale).with_prior(prior_rows)
+            solution = _solve_jit(solved.restrict(kept, x0), options, solver, solution.x)
             iterations += int(solution.iterations)
-    finished = _finish(
-        problem, solution, x0, kept, problem_solved.dof_used, robust_weights is not None
-    )
-    cov, sigma2, singular, x_final, final_residuals = jax.device_get(finished)
-    status_code = int(solution.status)
-    std_values = np.sqrt(np.maximum(np.diagonal(cov), 0.0))
-    kept_names = [names[i] for i in kept]
-    std = {n: float(s) for n, s in zip(kept_names, std_values, strict=True)}
-    condition = float(singular[0] / singular[-1]) if singular[-1] > 0 else float("inf")
-    robot_params = x_final[problem.n_unknowns :]
-    downweighted = []
-    if robust_weights is not None:
         for t_index, w in enumerate(robust_weights):
             for row in np.flatnonzero(w < 0.5):
                 downweighted.append(
                     {"term": t_index, "configuration": int(row), "weight": float(w[row])}
                 )
+
+    cov_unit, singular, x_final, rows = jax.device_get(_finish(solved, solution, x0, kept))
+    final = np.asarray(jax.jit(Problem.data_residuals)(problem, jnp.asarray(x_final)))
+    if noise is not None or prior_kept:
+        cov = cov_unit
+        sigma = 1.0 / row_scale
+        if noise is not None:
+            sigma = noise
+    else:
+        # The rows carry the IRLS weights when a robust loss was used.
+        sigma2 = float(np.sum(rows**2) / dof) if dof > 0 else float("nan")
+        cov = sigma2 * cov_unit
+        sigma = math.sqrt(sigma2) if sigma2 == sigma2 else float("nan")
+    std_values = np.sqrt(np.maximum(np.diagonal(cov), 0.0))
+    std = {n: float(s) for n, s in zip(kept_names, std_values, strict=True)}
+    condition = float(singular[0] / singular[-1]) if singular[-1] > 0 else float("inf")
+    robot_params = x_final[problem.n_unknowns :]
+
+    status_code = int(solution.status)
+    solver_status = STATUS_NAMES[status_code]
+    status, message = solver_status, STATUS_MESSAGES.get(status_code, "")
+    plausibility = plausible if plausible is not None else Plausibility()
+    robot_kept = [(i, n) for i, n in zip(kept, kept_names, strict=True) if i >= problem.n_unknowns]
+    implausible = plausibility.check(
+        [n for _, n in robot_kept],
+        [float(x0[i]) for i, _ in robot_kept],
+        [float(x_final[i]) for i, _ in robot_kept],
+        prior_kept,
+    )
+    if implausible:
+        status = IMPLAUSIBLE
+        listed = ", ".join(
+            f"{e['name']} by {e['change']:+.3g} (bound {e['bound']:.3g})" for e in implausible[:6]
+        )
+        message = (
+            f"implausible: the estimate moves {listed}{' ...' if len(implausible) > 6 else ''} "
+            "from nominal: the data do not pin the robot down (a degenerate valley or a wrong "
+            "minimum). Give a prior (--prior length=...,angle=...), fix parameters "
+            "(--free / --fix), add data of another kind, or widen --plausible"
+        )
     return CalibrationResult(
         robot=robot.with_params(robot_params),
         nominal=robot,
-        problem=problem,
+        problem=solved,
         x=np.array(x_final),
         x_initial=np.asarray(x0),
         identifiability=identifiability,
-        status=STATUS_NAMES[status_code],
-        message=STATUS_MESSAGES.get(status_code, ""),
+        status=status,
+        message=message,
         iterations=iterations,
-        rms_before=float(np.sqrt(2.0 * cost_initial / m)),
-        rms_after=float(np.sqrt(np.mean(final_residuals**2))),
+        rms_before=rms_before,
+        rms_after=float(np.sqrt(np.mean(final**2))),
         std=std,
-        sigma=float(np.sqrt(float(sigma2))),
+        sigma=float(sigma),
         solver=solver,
         condition_number=condition,
         loss=loss,
         downweighted=tuple(downweighted),
         excitation=excitation,
+        solver_status=solver_status,
+        covariance=np.asarray(cov),
+        noise=float(1.0 / row_scale) if (noise is not None or prior_kept) else float(sigma),
+        noise_source=noise_source,
+        prior=prior_kept,
+        implausible=tuple(implausible),
+        plausibility=plausibility,
+        row_scale=row_scale,
     )
 
 
@@ -483,28 +626,6 @@ def is_converged(result: CalibrationResult) -> bool:
 
 
 def plane_start_from_points(robot: Robot, joints, plane_ids=None) -> dict[int, tuple]:
-    """Initial planes for method 2 (eq. 12): nearest plane to the nominal terminal points of
-    each plane's configurations."""
-    from ._measurements import fit_plane
-
-    joints = np.asarray(joints, dtype=np.float64)
-    plane_ids = np.zeros(len(joints), dtype=int) if plane_ids is None else np.asarray(plane_ids)
-    points = terminal_points(robot, joints)
-    planes = {}
-    for p in np.unique(plane_ids):
-        members = points[plane_ids == p]
-        try:
-            planes[int(p)] = fit_plane(members)
-        except ValueError as err:
-            raise ValueError(f"plane {int(p)}: {err}") from None
-    return planes
-
-
-__all__ = [
-    "CalibrationResult",
-    "calibrate",
-    "plane_start_from_points",
-    "plane_term",
-    "structural_identifiability",
-    "synthetic_term",
-]
+    """Initial planes for method 2 (eq. 12) as (unit normal, offset) pairs: nearest plane to
+    the nominal terminal points of each plane's configurations."""
+    return {p: plane.as_pair() for p, plane in plane_starts(robot, joints, plane_ids).items()}

@@ -16,48 +16,97 @@ from pathlib import Path
 import numpy as np
 
 from ._files import read_user_file, write_text_atomic
+from ._methods import METHOD_NAMES, get_method
 from ._robot import REVOLUTE, Robot
 
-METHOD_COLUMNS = {
-    "position": ("x", "y", "z"),
-    "pose": ("x", "y", "z", "wx", "wy", "wz"),
-    "plane-known": (),
-    "plane-unknown": (),
-    "point": (),
-}
-ID_COLUMN = {"plane-known": "plane", "plane-unknown": "plane", "point": "point"}
-CLI_METHODS = tuple(METHOD_COLUMNS)
+TOOL_COLUMN = "tool"
+CLI_METHODS = METHOD_NAMES
 
 # Readings beyond these magnitudes are almost surely in another unit (degrees read as radians,
-# millimetres read as metres).
+# millimetres read as metres), for joints whose file gives no range.
 _PLAUSIBLE_RADIANS = 4 * math.pi
 _PLAUSIBLE_METRES = 10.0
+# Readings may pass a range the robot file gives by this share of its span (soft limits are
+# often conservative); a unit mistake (x 57 for degrees, x 1000 for millimetres) is far beyond.
+RANGE_SLACK = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
-    """One data file: joint readings (radians / metres), targets, and plane / point ids."""
+    """One data file: joint readings (radians / metres), targets, plane / point ids, and the
+    tool index of each row (None when the file has no tool column)."""
 
     method: str
     joints: np.ndarray
     targets: np.ndarray
     ids: np.ndarray | None
+    tools: np.ndarray | None = None
 
     @property
     def n_configs(self) -> int:
         return self.joints.shape[0]
 
+    def subset(self, rows) -> Dataset:
+        rows = np.asarray(rows)
+        return Dataset(
+            self.method,
+            self.joints[rows],
+            self.targets[rows],
+            None if self.ids is None else self.ids[rows],
+            None if self.tools is None else self.tools[rows],
+        )
+
 
 def _check_method(method: str) -> None:
-    if method not in METHOD_COLUMNS:
-        close = difflib.get_close_matches(method, CLI_METHODS, n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ValueError(f"unknown method {method!r}{hint}; use one of {', '.join(CLI_METHODS)}")
+    get_method(method)
 
 
-def load_data(path: str | Path, robot: Robot, method: str, joint_unit: str = "rad") -> Dataset:
-    """Read a data file for ``method``; every mistake is a one-line ValueError with the fix."""
-    _check_method(method)
+def check_joint_readings(robot: Robot, joints: np.ndarray, where: str, joint_unit="rad"):
+    """Refuse readings that cannot be what the robot reads: outside the robot file's own
+    ``qmin``/``qmax`` (by more than `RANGE_SLACK` of the span), or, for a joint without a
+    range, beyond 4 pi rad or 10 m (another unit, almost surely)."""
+    low, high = robot.joint_bounds()
+    for j, jtype in enumerate(robot.structure.joint_types):
+        column = joints[:, j]
+        unit = "rad" if jtype == REVOLUTE else "m"
+        fix = (
+            "pass --joint-unit deg if the readings are degrees"
+            if jtype == REVOLUTE and joint_unit == "rad"
+            else "check the unit of the readings"
+        )
+        if robot.info.ranges_given[j]:
+            slack = RANGE_SLACK * (high[j] - low[j])
+            bad = (column < low[j] - slack) | (column > high[j] + slack)
+            if np.any(bad):
+                worst = float(column[np.flatnonzero(bad)[0]])
+                raise ValueError(
+                    f"{where}: q{j + 1} = {worst:g} {unit} is outside the robot's range "
+                    f"[{low[j]:g}, {high[j]:g}] {unit} (qmin/qmax of the robot file); {fix}, "
+                    "widen qmin/qmax, or pass --no-joint-check"
+                )
+            continue
+        limit = _PLAUSIBLE_RADIANS if jtype == REVOLUTE else _PLAUSIBLE_METRES
+        worst = float(np.max(np.abs(column))) if column.size else 0.0
+        if worst > limit:
+            raise ValueError(
+                f"{where}: q{j + 1} reaches {worst:g} {unit}, implausible for a {jtype} joint; "
+                f"{fix}, give the joint's qmin/qmax in the robot file, or pass --no-joint-check"
+            )
+
+
+def load_data(
+    path: str | Path,
+    robot: Robot,
+    method: str,
+    joint_unit: str = "rad",
+    check_joints: bool = True,
+) -> Dataset:
+    """Read a data file for ``method``; every mistake is a one-line ValueError with the fix.
+
+    ``check_joints``: refuse readings outside the robot's ranges (see
+    `check_joint_readings`); False turns the check off.
+    """
+    spec = get_method(method)
     if joint_unit not in ("rad", "deg"):
         raise ValueError(f"joint unit must be 'rad' or 'deg', not {joint_unit!r}")
     path = Path(path)
@@ -76,9 +125,9 @@ def load_data(path: str | Path, robot: Robot, method: str, joint_unit: str = "ra
     columns = [c.strip() for c in header.split(",")]
     n = robot.n_joints
     joint_cols = [f"q{j}" for j in range(1, n + 1)]
-    wanted = list(joint_cols) + list(METHOD_COLUMNS[method])
-    id_col = ID_COLUMN.get(method)
-    allowed = wanted + ([id_col] if id_col else [])
+    wanted = list(joint_cols) + list(spec.columns)
+    id_col = spec.id_column
+    allowed = wanted + ([id_col] if id_col else []) + [TOOL_COLUMN]
     for c in columns:
         if c not in allowed:
             if c.startswith("q") and c[1:].isdigit():
@@ -95,15 +144,15 @@ def load_data(path: str | Path, robot: Robot, method: str, joint_unit: str = "ra
     if len(set(columns)) != len(columns):
         dup = next(c for c in columns if columns.count(c) > 1)
         raise ValueError(f"{path}:{header_line}: column {dup!r} appears twice")
-    missing = [c for c in wanted if c not in columns]
-    if method == "point" and id_col not in columns:
-        missing.append(id_col)
+    required = wanted + ([id_col] if spec.id_required else [])
+    missing = [c for c in required if c not in columns]
     if missing:
         raise ValueError(
             f"{path}:{header_line}: missing column(s) {', '.join(missing)} for method {method}; "
-            f"the header must name {', '.join(wanted + ([id_col] if method == 'point' else []))}"
+            f"the header must name {', '.join(required)}"
         )
-    rows = []
+    tool_at = columns.index(TOOL_COLUMN) if TOOL_COLUMN in columns else None
+    rows, tool_cells = [], []
     for number, line in lines[1:]:
         cells = [c.strip() for c in line.split(",")]
         if len(cells) != len(columns):
@@ -112,7 +161,11 @@ def load_data(path: str | Path, robot: Robot, method: str, joint_unit: str = "ra
                 "columns; give one value per column"
             )
         row = []
-        for name, cell in zip(columns, cells, strict=True):
+        for k, (name, cell) in enumerate(zip(columns, cells, strict=True)):
+            if k == tool_at:
+                tool_cells.append((number, cell))
+                row.append(0.0)
+                continue
             try:
                 value = float(cell)
             except ValueError:
@@ -133,19 +186,10 @@ def load_data(path: str | Path, robot: Robot, method: str, joint_unit: str = "ra
     for j, jtype in enumerate(robot.structure.joint_types):
         if jtype == REVOLUTE and joint_unit == "deg":
             joints[:, j] = np.radians(joints[:, j])
-        limit = _PLAUSIBLE_RADIANS if jtype == REVOLUTE else _PLAUSIBLE_METRES
-        worst = float(np.max(np.abs(joints[:, j])))
-        if worst > limit:
-            unit = "rad" if jtype == REVOLUTE else "m"
-            fix = (
-                "pass --joint-unit deg if the readings are degrees"
-                if jtype == REVOLUTE and joint_unit == "rad"
-                else "check the unit of the readings"
-            )
-            raise ValueError(
-                f"{path}: q{j + 1} reaches {worst:g} {unit}, implausible for a {jtype} joint; {fix}"
-            )
-    targets = table[:, [col[c] for c in METHOD_COLUMNS[method]]]
+    if check_joints:
+        check_joint_readings(robot, joints, str(path), joint_unit)
+    targets = table[:, [col[c] for c in spec.columns]]
+    tools = _tool_indices(robot, tool_cells, path) if tool_at is not None else None
     ids = None
     if id_col and id_col in col:
         raw = table[:, col[id_col]]
@@ -161,33 +205,64 @@ def load_data(path: str | Path, robot: Robot, method: str, joint_unit: str = "ra
                 "use ids below 2**53"
             )
         ids = raw.astype(np.int64)
-    return Dataset(method, joints, targets, ids)
+    return Dataset(method, joints, targets, ids, tools)
 
 
-def format_data(robot: Robot, method: str, joints, targets=None, ids=None, comment="") -> str:
-    """CSV text of a data set (full float precision), with an optional leading comment."""
-    _check_method(method)
+def _tool_indices(robot: Robot, cells, path) -> np.ndarray:
+    """The ``tool`` column as tool indices: an empty cell means the first tool."""
+    names = robot.structure.tool_names
+    out = np.zeros(len(cells), dtype=np.int32)
+    for i, (number, cell) in enumerate(cells):
+        if cell == "":
+            continue
+        if cell not in names:
+            known = [n for n in names if n]
+            close = difflib.get_close_matches(cell, known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            listed = (
+                f"its tools are {', '.join(known)}"
+                if known
+                else "it has one unnamed [tool]; name tools with [[tool]] tables"
+            )
+            raise ValueError(f"{path}:{number}: the robot has no tool {cell!r}{hint}; {listed}")
+        out[i] = names.index(cell)
+    return out
+
+
+def format_data(
+    robot: Robot, method: str, joints, targets=None, ids=None, comment="", tools=None
+) -> str:
+    """CSV text of a data set (full float precision), with an optional leading comment;
+    ``tools``: per row a tool index (written as the tool's name)."""
+    spec = get_method(method)
     joints = np.asarray(joints, dtype=np.float64)
-    columns = [f"q{j}" for j in range(1, robot.n_joints + 1)] + list(METHOD_COLUMNS[method])
+    columns = [f"q{j}" for j in range(1, robot.n_joints + 1)] + list(spec.columns)
     blocks = [joints]
-    if METHOD_COLUMNS[method]:
-        blocks.append(np.asarray(targets, dtype=np.float64))
-    id_col = ID_COLUMN.get(method)
+    if spec.columns:
+        blocks.append(np.asarray(targets, dtype=np.float64).reshape(len(joints), -1))
+    id_col = spec.id_column
     out = io.StringIO()
     for line in comment.splitlines():
         out.write(f"# {line}\n")
     if id_col and ids is not None:
         columns.append(id_col)
+    names = robot.structure.tool_names
+    if tools is not None:
+        columns.append(TOOL_COLUMN)
     out.write(",".join(columns) + "\n")
     table = np.concatenate(blocks, axis=1)
     for i, row in enumerate(table):
         cells = [repr(float(v)) for v in row]
         if id_col and ids is not None:
             cells.append(str(int(ids[i])))
+        if tools is not None:
+            cells.append(names[int(tools[i])])
         out.write(",".join(cells) + "\n")
     return out.getvalue()
 
 
-def save_data(path, robot: Robot, method: str, joints, targets=None, ids=None, comment=""):
+def save_data(
+    path, robot: Robot, method: str, joints, targets=None, ids=None, comment="", tools=None
+):
     """Write a data file atomically."""
-    write_text_atomic(path, format_data(robot, method, joints, targets, ids, comment))
+    write_text_atomic(path, format_data(robot, method, joints, targets, ids, comment, tools))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._paper import default_robot_path
+from ._bundled import bundled_robot_path
 
 ERRORS = (2e-3, 2e-3)  # parameter error std: metres, radians
 ENCODER_NOISE = 1e-5  # rad
@@ -25,25 +25,27 @@ N_CONFIGS = 100
 N_HELD_OUT = 200
 
 
-def _plane_distances(robot, joints, normal, offset):
-    from ._sampling import terminal_points
-
-    return terminal_points(robot, joints) @ normal - offset
+def add_command(sub) -> None:
+    p = sub.add_parser("demo", help="end-to-end calibrations: simulated PUMA 560, measured Panda")
+    p.add_argument("--out", default="out", help="folder for the plot (default out/)")
+    p.add_argument("--seed", type=int, default=7)
+    p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    from . import calibrate
-    from ._calibrate import plane_start_from_points
-    from ._measurements import plane_geometry, plane_term, position_term
+    from ._calibrate import calibrate
+    from ._measurements import plane_term, position_term
+    from ._methods import plane_starts
+    from ._planes import Plane
     from ._robot_io import load_robot
     from ._sampling import generic_plane, terminal_points
     from ._simulate import ErrorScale, Noise, perturb, simulate_data
 
     started = time.perf_counter()
     rng = np.random.default_rng(args.seed)
-    nominal = load_robot(default_robot_path())
+    nominal = load_robot(bundled_robot_path("puma560"))
     real = perturb(nominal, ErrorScale(*ERRORS), rng)
-    plane = generic_plane(nominal, rng)
+    plane = Plane.coerce(generic_plane(nominal, rng))
     planes = {0: plane}
     print(
         f"jaxcal demo: {nominal.name}, real robot = nominal + errors "
@@ -93,17 +95,16 @@ def run(args) -> int:
             planes,
         )
         unknown = method == "plane-unknown"
-        start = plane_start_from_points(nominal, data.joints) if unknown else planes
+        start = plane_starts(nominal, data.joints) if unknown else planes
         term = plane_term(nominal, data.joints, start, unknown=unknown)
         result = calibrate(nominal, term)
         # Before: the nominal robot against the known plane (method 1) or against the plane
         # fitted to its own touches (eq. 12, method 2); after: the calibrated robot against
         # the known or identified plane.
-        normal0, offset0 = start[0]
         unknowns, _ = result.problem.split(result.x)
-        normals, offsets = plane_geometry(result.problem.terms[0], unknowns[0])
-        before = _plane_distances(nominal, held_planar.joints, normal0, offset0)
-        after = _plane_distances(result.robot, held_planar.joints, normals[0], offsets[0])
+        ((_, identified, _),) = result.problem.terms[0].planes_at(unknowns[0])
+        before = start[0].distance(terminal_points(nominal, held_planar.joints))
+        after = identified.distance(terminal_points(result.robot, held_planar.joints))
         label = "method 1 (known plane)" if not unknown else "method 2 (unknown plane)"
         rows.append((label, result, "distance to plane", before, after))
 

@@ -48,6 +48,8 @@ class Identifiability:
             before it in preference order (0 for no-effect columns).
         rank_tol, null_tol: the tolerances used.
         order: the preference order used.
+        fixed: the parameters held at their values by the user (``--fix``, or not named by
+            ``--free``): not candidates, neither identifiable nor counted as non-identifiable.
     """
 
     parameters: tuple[str, ...]
@@ -61,6 +63,7 @@ class Identifiability:
     rank_tol: float
     null_tol: float
     order: tuple[str, ...]
+    fixed: tuple[str, ...] = ()
 
     @property
     def kept_mask(self) -> np.ndarray:
@@ -71,7 +74,11 @@ class Identifiability:
     def margin(self) -> tuple[float, float]:
         """(smallest sine among kept columns, largest sine among dropped ones)."""
         kept = [self.sines[n] for n in self.identifiable]
-        dropped = [self.sines[n] for n in self.non_identifiable if n not in self.no_effect]
+        dropped = [
+            self.sines[n]
+            for n in self.non_identifiable
+            if n not in self.no_effect and n in self.sines
+        ]
         return (min(kept) if kept else float("nan"), max(dropped) if dropped else 0.0)
 
     def to_json(self, method: str | None = None) -> dict:
@@ -90,6 +97,7 @@ class Identifiability:
             "smallest_kept_sine": smallest_kept,
             "largest_dropped_sine": largest_dropped,
             "preference_order": list(self.order),
+            "fixed": list(self.fixed),
         }
         return doc
 
@@ -115,11 +123,36 @@ def identify_base_parameters(
     prefer=None,
     rank_tol: float = DEFAULT_RANK_TOL,
     null_tol: float = DEFAULT_NULL_TOL,
+    fixed=(),
 ) -> Identifiability:
-    """Rank analysis of an observation matrix W (rows: measurements, columns: ``names``)."""
+    """Rank analysis of an observation matrix W (rows: measurements, columns: ``names``).
+
+    ``fixed``: names held at their values (not candidates): their columns are left out, so
+    the identifiable set is chosen among the others (INTERFACE.md section 8, ``--fix``).
+    """
     w = np.asarray(observation_matrix, dtype=np.float64)
     if w.ndim != 2 or w.shape[1] != len(names):
         raise ValueError(f"observation matrix has shape {w.shape}; expected (m, {len(names)})")
+    fixed_set = set(fixed)
+    unknown_fixed = fixed_set - set(names)
+    if unknown_fixed:
+        raise ValueError(f"fixed names {sorted(unknown_fixed)} are not parameters")
+    all_names = tuple(names)
+    if fixed_set:
+        columns = [i for i, n in enumerate(all_names) if n not in fixed_set]
+        inner = identify_base_parameters(
+            w[:, columns],
+            tuple(all_names[i] for i in columns),
+            prefer=[p for p in (prefer or []) if p not in fixed_set] or None,
+            rank_tol=rank_tol,
+            null_tol=null_tol,
+        )
+        return dataclasses.replace(
+            inner,
+            parameters=all_names,
+            order=tuple(n for n in preference_order(all_names, prefer) if n not in fixed_set),
+            fixed=tuple(n for n in all_names if n in fixed_set),
+        )
     if not np.all(np.isfinite(w)):
         raise ValueError("observation matrix has NaN or inf entries; check the robot and data")
     order = preference_order(tuple(names), prefer)

@@ -1,16 +1,12 @@
-"""Measurement models as residual functions, one per calibration method.
+"""Measurement models as residual functions, one per kind of data.
 
 A `Term` is one block of data taken by one method (joint readings plus what was measured). Its
-residual, model minus measurement, is a pure function of the stacked unknown vector
+residual, model minus measurement, is a pure function of the robot parameters and the term's
+own unknowns (plane coefficients, an anchor), so the observation matrix W of eq. (3) is
+`jax.jacfwd` of the stacked residual (see `_problem.py`), for every method alike.
 
-    x = [method unknowns (plane coefficients) ..., robot parameters ...]
-
-so the observation matrix W of eq. (3) is `jax.jacfwd` of the stacked residual (see
-`_observation.py`), for every method alike. A `Problem` is a robot structure plus terms; it
-names the unknowns in the contract's order (INTERFACE.md section 3: method unknowns first).
-
-Methods
--------
+Kinds
+-----
 ``position``: P(q) - P_measured, 3 rows a configuration (eq. 2 restricted to position).
 ``pose``: position rows plus log(R(q) R_measured^T), a world-frame rotation vector (eq. 2).
 ``plane``: signed distance n . P(q) - d of the terminal point to its plane, 1 row a
@@ -22,19 +18,25 @@ Methods
     closed form (its least-squares estimate is the group mean) gives exactly these centred
     residuals and centred Jacobian: variable projection, which keeps the full problem's
     Gauss-Newton steps and residual sum of squares while carrying no extra unknowns. Each group
-    still consumes 3 degrees of freedom (`Term.dof_used`).
+    still consumes 3 degrees of freedom (`Term.dof_used`). Known distances between points (a
+    two-socket artefact, a ball bar) add one row each: |mean_A - mean_B| - L.
+``distance``: |P(q) - anchor| - (length + offset), 1 row a configuration: a draw-wire sensor or
+    telescopic ball bar to a fixed unknown anchor (INTERFACE.md section 9).
+
+With several tools on the arm, each configuration's terminal point is that of its own tool
+(`Term.tools`, an index per configuration).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._kinematics import chain, terminal_xyz
+from ._planes import Plane, chart_geometry, chart_start, chart_unknown_names
 from ._robot import Robot, RobotStructure
 from ._so3 import exp_entries, log_entries
 
@@ -42,19 +44,10 @@ POSITION = "position"
 POSE = "pose"
 PLANE = "plane"
 POINT = "point"
-METHODS = (POSITION, POSE, PLANE, POINT)
-
-# How a plane's three unknowns are coordinated (per plane, static):
-#  "known": no unknowns, the plane is data.
-#  "abc":   the paper's coefficients (a, b, c) of a x + b y + c z + 1 = 0, eq. (6).
-#  "tilt":  normal n0 + t1 e1 + t2 e2 normalised, offset d0 + s; regular for planes through or
-#           near the world origin, where the paper's form does not exist.
-PLANE_CHARTS = ("known", "abc", "tilt")
-
-# A plane far enough from the world origin is coordinated by the paper's (a, b, c); nearer, by
-# the tilt chart, because a x + b y + c z + 1 = 0 cannot pass through the origin and an
-# estimate may have to cross it while it converges.
-ABC_MIN_DISTANCE = 0.05
+DISTANCE = "distance"
+KINDS = (POSITION, POSE, PLANE, POINT, DISTANCE)
+ROWS_PER_CONFIG = {POSITION: 3, POSE: 6, PLANE: 1, POINT: 3, DISTANCE: 1}
+ANCHOR_NAMES = ("anchor.x", "anchor.y", "anchor.z", "anchor.offset")
 
 
 @jax.tree_util.register_pytree_node_class
@@ -64,18 +57,23 @@ class Term:
 
     Array fields (pytree leaves):
         joints: joint readings, (n_configs, n_joints), radians / metres.
-        targets: measured positions (n_configs, 3) or poses (n_configs, 6: x, y, z and a
-            world-frame rotation vector); (n_configs, 0) for the autonomous methods.
+        targets: measured positions (n_configs, 3), poses (n_configs, 6: x, y, z and a
+            world-frame rotation vector), lengths (n_configs, 1); (n_configs, 0) for the
+            autonomous methods.
         labels: per configuration, the index (0..n_labels-1) of its plane or point group.
         planes: per plane, reference normal (3), offset (1), tangent basis e1 (3), e2 (3); the
-            plane is n . x = d. Shape (n_planes, 10); (0, 10) for other methods.
+            plane is n . x = d. Shape (n_planes, 10); (0, 10) for other kinds.
         weight: per-configuration weights (n_configs,) multiplying that configuration's
-            residual rows (a method weight, times robust-loss weights when those are used).
-    Static fields: ``method``, ``n_labels``, ``label_ids`` (the user's plane or point ids),
-    ``charts`` (one entry of PLANE_CHARTS per plane), ``group_size``: for point data whose
-    groups are contiguous and equally sized (labels 0,0,..,1,1,..), the configurations per
-    point, else 0 (then the group means are taken by segment sums, which are 2-3x slower
-    under `jacfwd` on CPU than the reshape this allows).
+            residual rows (a method weight over the noise, times robust-loss weights).
+        tools: per configuration, the index of its tool in the robot's tools.
+        lengths: known distances between point groups (n_pairs,), metres.
+        anchor: the distance method's anchor x, y, z and offset (its start, or its known
+            value); (0,) for other kinds.
+    Static fields: ``method`` (one of KINDS), ``n_labels``, ``label_ids`` (the user's plane or
+    point ids), ``charts`` (one per plane, see `_planes`), ``group_size`` (for point data whose
+    groups are contiguous and equally sized, the configurations per point, else 0: then the
+    group means are taken by segment sums, 2-3x slower under `jacfwd` on CPU than the
+    reshape this allows), ``pairs`` (label indices of each known distance), ``anchor_known``.
     """
 
     method: str
@@ -84,27 +82,38 @@ class Term:
     labels: jax.Array
     planes: jax.Array
     weight: jax.Array
+    tools: jax.Array = None  # type: ignore[assignment]
+    lengths: jax.Array = None  # type: ignore[assignment]
+    anchor: jax.Array = None  # type: ignore[assignment]
     n_labels: int = 1
     label_ids: tuple[int, ...] = (0,)
     charts: tuple[str, ...] = ()
     group_size: int = 0
+    pairs: tuple[tuple[int, int], ...] = ()
+    anchor_known: bool = False
+
+    def __post_init__(self):
+        n = self.joints.shape[0]
+        if self.tools is None:
+            object.__setattr__(self, "tools", jnp.zeros(n, dtype=jnp.int32))
+        if self.lengths is None:
+            object.__setattr__(self, "lengths", jnp.zeros(len(self.pairs)))
+        if self.anchor is None:
+            object.__setattr__(self, "anchor", jnp.zeros(0))
+
+    _LEAVES = ("joints", "targets", "labels", "planes", "weight", "tools", "lengths", "anchor")
+    _STATIC = ("method", "n_labels", "label_ids", "charts", "group_size", "pairs", "anchor_known")
 
     def tree_flatten(self):
-        leaves = (self.joints, self.targets, self.labels, self.planes, self.weight)
-        static = (self.method, self.n_labels, self.label_ids, self.charts, self.group_size)
-        return leaves, static
+        return tuple(getattr(self, k) for k in self._LEAVES), tuple(
+            getattr(self, k) for k in self._STATIC
+        )
 
     @classmethod
     def tree_unflatten(cls, static, leaves):
-        method, n_labels, label_ids, charts, group_size = static
-        return cls(
-            method,
-            *leaves,
-            n_labels=n_labels,
-            label_ids=label_ids,
-            charts=charts,
-            group_size=group_size,
-        )
+        fields = dict(zip(cls._LEAVES, leaves, strict=True))
+        fields.update(zip(cls._STATIC, static, strict=True))
+        return cls(**fields)
 
     @property
     def n_configs(self) -> int:
@@ -112,11 +121,11 @@ class Term:
 
     @property
     def rows_per_config(self) -> int:
-        return {POSITION: 3, POSE: 6, PLANE: 1, POINT: 3}[self.method]
+        return ROWS_PER_CONFIG[self.method]
 
     @property
     def n_rows(self) -> int:
-        return self.n_configs * self.rows_per_config
+        return self.n_configs * self.rows_per_config + len(self.pairs)
 
     @property
     def dof_used(self) -> int:
@@ -124,12 +133,11 @@ class Term:
         return 3 * self.n_labels if self.method == POINT else 0
 
     def unknown_names(self) -> tuple[str, ...]:
-        names = []
+        if self.method == DISTANCE:
+            return () if self.anchor_known else ANCHOR_NAMES
+        names: list[str] = []
         for plane_id, chart in zip(self.label_ids, self.charts, strict=False):
-            if chart == "abc":
-                names += [f"plane{plane_id}.{c}" for c in ("a", "b", "c")]
-            elif chart == "tilt":
-                names += [f"plane{plane_id}.{c}" for c in ("tilt1", "tilt2", "offset")]
+            names += chart_unknown_names(plane_id, chart)
         return tuple(names)
 
     @property
@@ -137,61 +145,59 @@ class Term:
         return len(self.unknown_names())
 
     def initial_unknowns(self) -> np.ndarray:
-        """Starting values of the unknowns: the reference planes in their chart."""
+        """Starting values of the unknowns: the reference planes in their chart, the anchor."""
+        if self.method == DISTANCE:
+            return np.zeros(0) if self.anchor_known else np.asarray(self.anchor, dtype=np.float64)
         planes = np.asarray(self.planes)
-        values = []
-        for p, chart in enumerate(self.charts):
-            if chart == "abc":
-                normal, offset = planes[p, :3], planes[p, 3]
-                values += list(-normal / offset)
-            elif chart == "tilt":
-                values += [0.0, 0.0, 0.0]
-        return np.array(values, dtype=np.float64)
+        values = [chart_start(planes[p], chart) for p, chart in enumerate(self.charts)]
+        return np.concatenate(values) if values else np.zeros(0)
 
     def with_weight(self, weight) -> Term:
         """The same data with other weights: a scalar or one per configuration."""
         return dataclasses.replace(self, weight=_weights(weight, self.n_configs))
 
-
-def tangent_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors completing ``normal`` to a right-handed orthonormal basis."""
-    normal = normal / np.linalg.norm(normal)
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    e1 = np.cross(normal, helper)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(normal, e1)
-
-
-def plane_row(normal, offset) -> np.ndarray:
-    """The 10 numbers a Term stores per plane: unit normal, offset, tangent basis."""
-    normal = np.asarray(normal, dtype=np.float64)
-    norm = np.linalg.norm(normal)
-    if not np.isfinite(norm) or norm < 1e-12:
-        raise ValueError("plane normal is zero or not finite; give a nonzero normal")
-    normal = normal / norm
-    offset = float(offset) / norm
-    e1, e2 = tangent_basis(normal)
-    return np.concatenate([normal, [offset], e1, e2])
-
-
-def plane_from_abc(a: float, b: float, c: float) -> tuple[np.ndarray, float]:
-    """Unit normal and offset (n . x = d) of the paper's plane a x + b y + c z + 1 = 0."""
-    coeffs = np.array([a, b, c], dtype=np.float64)
-    norm = np.linalg.norm(coeffs)
-    if not np.all(np.isfinite(coeffs)) or norm < 1e-12:
-        raise ValueError(
-            f"plane coefficients ({a}, {b}, {c}) are degenerate; give a, b, c not all zero "
-            "(a x + b y + c z + 1 = 0), or a unit normal and offset nx,ny,nz,d"
+    def subset(self, rows) -> Term:
+        """The term restricted to some configurations (host-side: for held-out splits)."""
+        rows = np.asarray(rows)
+        labels = np.asarray(self.labels)[rows]
+        if self.method == POINT:
+            joints = np.asarray(self.joints)[rows]
+            ids = np.asarray(self.label_ids)[labels]
+            distances = {
+                (self.label_ids[a], self.label_ids[b]): float(length)
+                for (a, b), length in zip(self.pairs, np.asarray(self.lengths), strict=True)
+                if self.label_ids[a] in ids and self.label_ids[b] in ids
+            }
+            return _point_term_arrays(
+                joints,
+                ids,
+                np.asarray(self.weight)[rows],
+                np.asarray(self.tools)[rows],
+                distances,
+            )
+        return dataclasses.replace(
+            self,
+            joints=jnp.asarray(np.asarray(self.joints)[rows]),
+            targets=jnp.asarray(np.asarray(self.targets)[rows]),
+            labels=jnp.asarray(labels),
+            weight=jnp.asarray(np.asarray(self.weight)[rows]),
+            tools=jnp.asarray(np.asarray(self.tools)[rows]),
         )
-    return coeffs / norm, -1.0 / norm
 
-
-def abc_from_plane(normal, offset) -> tuple[float, float, float] | None:
-    """The paper's coefficients of n . x = d, or None for a plane through the origin."""
-    if abs(offset) < 1e-12:
-        return None
-    coeffs = -np.asarray(normal, dtype=np.float64) / offset
-    return tuple(float(c) for c in coeffs)
+    def planes_at(self, unknowns) -> list[tuple[int, Plane, bool]]:
+        """(plane id, plane, known) for each plane at given unknown values (host-side)."""
+        unknowns = jnp.asarray(unknowns, dtype=jnp.float64)
+        out, cursor = [], 0
+        for p, (plane_id, chart) in enumerate(zip(self.label_ids, self.charts, strict=True)):
+            width = len(chart_unknown_names(plane_id, chart))
+            normal, offset = chart_geometry(
+                self.planes[p], chart, unknowns[cursor : cursor + width]
+            )
+            cursor += width
+            out.append(
+                (plane_id, Plane(tuple(np.asarray(normal)), float(offset)), chart == "known")
+            )
+        return out
 
 
 def _plane_geometry(term: Term, unknowns: jax.Array):
@@ -199,46 +205,49 @@ def _plane_geometry(term: Term, unknowns: jax.Array):
     normals, offsets = [], []
     cursor = 0
     for p, chart in enumerate(term.charts):
-        row = term.planes[p]
-        if chart == "known":
-            normal, offset = row[:3], row[3]
-        elif chart == "abc":
-            coeffs = unknowns[cursor : cursor + 3]
-            cursor += 3
-            norm = jnp.sqrt(jnp.sum(coeffs**2))
-            normal, offset = coeffs / norm, -1.0 / norm
-        else:
-            t1, t2, s = unknowns[cursor], unknowns[cursor + 1], unknowns[cursor + 2]
-            cursor += 3
-            direction = row[:3] + t1 * row[4:7] + t2 * row[7:10]
-            normal = direction / jnp.sqrt(jnp.sum(direction**2))
-            offset = row[3] + s
+        width = 0 if chart == "known" else 3
+        normal, offset = chart_geometry(term.planes[p], chart, unknowns[cursor : cursor + width])
+        cursor += width
         normals.append(normal)
         offsets.append(offset)
     return jnp.stack(normals), jnp.stack(offsets)
 
 
-def plane_geometry(term: Term, unknowns) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals and offsets of a plane term's planes at given unknown values."""
-    normals, offsets = _plane_geometry(term, jnp.asarray(unknowns, dtype=jnp.float64))
-    return np.asarray(normals), np.asarray(offsets)
+def _tools_arg(structure: RobotStructure, term: Term):
+    """The per-configuration tool indices where the robot has several tools (static None
+    otherwise: one tool, no selection in the compiled program)."""
+    return term.tools if structure.n_tools > 1 else None
 
 
-def _positions(structure: RobotStructure, params, joints):
-    """Terminal points as three (n_configs,) arrays (the point form of the DGM)."""
-    return terminal_xyz(structure, params, joints.T)
+def terminal_points(structure: RobotStructure, params, term: Term):
+    """The term's terminal points as three (n_configs,) arrays (the point form of the DGM)."""
+    return terminal_xyz(structure, params, term.joints.T, _tools_arg(structure, term))
+
+
+def _group_means(term: Term, coords):
+    """Per point group, the mean of each coordinate: (n_labels,) arrays."""
+    if term.group_size:
+        shape = (term.n_labels, term.group_size)
+        return [jnp.mean(c.reshape(shape), axis=1) for c in coords]
+    counts = jax.ops.segment_sum(jnp.ones_like(coords[0]), term.labels, num_segments=term.n_labels)
+    return [
+        jax.ops.segment_sum(c, term.labels, num_segments=term.n_labels) / counts for c in coords
+    ]
 
 
 def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> jax.Array:
-    """Model minus measurement for one term, (n_configs, rows_per_config), unweighted."""
+    """Model minus measurement for one term, (n_configs, rows_per_config), unweighted; the
+    point method's known distances are `pair_residual`."""
     if term.method == POSITION:
         # The barrier keeps XLA from recomputing the whole chain once per stacked component
         # (measured: 50x slower inside the vmapped sweeps without it).
-        px, py, pz = jax.lax.optimization_barrier(_positions(structure, params, term.joints))
+        px, py, pz = jax.lax.optimization_barrier(terminal_points(structure, params, term))
         return jnp.stack([px, py, pz], axis=-1) - term.targets
     if term.method == POSE:
         # The barrier makes XLA compute the frame once instead of once per consumer entry.
-        x, y, z, p = jax.lax.optimization_barrier(chain(structure, params, term.joints.T))
+        x, y, z, p = jax.lax.optimization_barrier(
+            chain(structure, params, term.joints.T, _tools_arg(structure, term))
+        )
         model = (x, y, z)  # model[k][i] = R[i, k]
         measured = exp_entries((term.targets[:, 3], term.targets[:, 4], term.targets[:, 5]))
         # E = R_model R_measured^T entrywise: E_ij = sum_k R_ik M_jk.
@@ -259,7 +268,7 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
             axis=-1,
         )
     if term.method == PLANE:
-        px, py, pz = _positions(structure, params, term.joints)
+        px, py, pz = terminal_points(structure, params, term)
         normals, offsets = _plane_geometry(term, unknowns)
         # Elementwise per plane (a gather of per-row normals is slow under jacfwd on CPU).
         distance = 0.0
@@ -268,95 +277,61 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
             on_p = n[0] * px + n[1] * py + n[2] * pz - d
             distance = on_p if term.n_labels == 1 else jnp.where(term.labels == p, on_p, distance)
         return jnp.broadcast_to(distance, px.shape)[:, None]
-    if term.method == POINT and term.group_size:
-        # Contiguous equal groups: each group's mean by a reshape, coordinate by coordinate
-        # (no gathers or scatters under jacfwd).
-        coords = jax.lax.optimization_barrier(_positions(structure, params, term.joints))
-        shape = (term.n_labels, term.group_size)
-        centred = []
-        for c in coords:
-            grouped = c.reshape(shape)
-            centred.append((grouped - jnp.mean(grouped, axis=1, keepdims=True)).reshape(-1))
-        return jnp.stack(centred, axis=-1)
     if term.method == POINT:
-        px, py, pz = _positions(structure, params, term.joints)
-        points = jnp.stack([px, py, pz], axis=-1)
-        sums = jax.ops.segment_sum(points, term.labels, num_segments=term.n_labels)
-        counts = jax.ops.segment_sum(jnp.ones_like(px), term.labels, num_segments=term.n_labels)
-        means = sums / counts[:, None]
-        return points - means[term.labels]
-    raise ValueError(f"unknown method {term.method!r}; use one of {', '.join(METHODS)}")
+        coords = jax.lax.optimization_barrier(terminal_points(structure, params, term))
+        means = _group_means(term, coords)
+        if term.group_size:
+            # Contiguous equal groups: each group's mean by a reshape, coordinate by
+            # coordinate (no gathers or scatters under jacfwd).
+            shape = (term.n_labels, term.group_size)
+            centred = [
+                (c.reshape(shape) - m[:, None]).reshape(-1)
+                for c, m in zip(coords, means, strict=True)
+            ]
+        else:
+            centred = [c - m[term.labels] for c, m in zip(coords, means, strict=True)]
+        return jnp.stack(centred, axis=-1)
+    if term.method == DISTANCE:
+        px, py, pz = terminal_points(structure, params, term)
+        anchor = term.anchor if term.anchor_known else unknowns
+        gap = jnp.sqrt((px - anchor[0]) ** 2 + (py - anchor[1]) ** 2 + (pz - anchor[2]) ** 2)
+        return (gap - (term.targets[:, 0] + anchor[3]))[:, None]
+    raise ValueError(f"unknown term kind {term.method!r}; use one of {', '.join(KINDS)}")
 
 
-@jax.tree_util.register_pytree_node_class
-@dataclasses.dataclass(frozen=True)
-class Problem:
-    """A robot structure and the data terms it is calibrated from.
+def pair_residual(structure: RobotStructure, params, term: Term) -> jax.Array:
+    """Known distances of the point method: |mean_A - mean_B| - L per pair, (n_pairs,)."""
+    if not term.pairs:
+        return jnp.zeros(0)
+    means = _group_means(term, terminal_points(structure, params, term))
+    rows = []
+    for (a, b), length in zip(term.pairs, term.lengths, strict=True):
+        gap = jnp.sqrt(sum((m[a] - m[b]) ** 2 for m in means))
+        rows.append(gap - length)
+    return jnp.stack(rows)
 
-    The unknown vector is ``[term unknowns in term order ..., robot parameters ...]``, named by
-    `parameter_names`.
-    """
 
-    structure: RobotStructure
-    terms: tuple[Term, ...]
+def weighted_rows(structure: RobotStructure, params, unknowns, term: Term) -> jax.Array:
+    """The term's weighted residual rows, flat: configurations first, then known distances
+    (weighted by the term's mean weight: they are measurements of the same kind)."""
+    rows = (term.weight[:, None] * term_residual(structure, params, unknowns, term)).reshape(-1)
+    if not term.pairs:
+        return rows
+    pair = jnp.mean(term.weight) * pair_residual(structure, params, term)
+    return jnp.concatenate([rows, pair])
 
-    def tree_flatten(self):
-        return (self.terms,), self.structure
 
-    @classmethod
-    def tree_unflatten(cls, structure, leaves):
-        return cls(structure, tuple(leaves[0]))
+def configuration_sizes(structure: RobotStructure, params, unknowns, term: Term):
+    """Per configuration, the size of its residual (unweighted): the position error norm, the
+    absolute plane distance, the distance to its point's mean, the absolute length error; and
+    for pose data the orientation error angle (else None)."""
+    r = term_residual(structure, params, unknowns, term)
+    if term.method == POSE:
+        return jnp.linalg.norm(r[:, :3], axis=1), jnp.linalg.norm(r[:, 3:], axis=1)
+    return jnp.linalg.norm(r, axis=1), None
 
-    @property
-    def unknown_names(self) -> tuple[str, ...]:
-        return tuple(name for term in self.terms for name in term.unknown_names())
 
-    @property
-    def parameter_names(self) -> tuple[str, ...]:
-        return self.unknown_names + self.structure.parameter_names
-
-    @property
-    def n_unknowns(self) -> int:
-        return len(self.unknown_names)
-
-    @property
-    def n_rows(self) -> int:
-        return sum(term.n_rows for term in self.terms)
-
-    @property
-    def dof_used(self) -> int:
-        return sum(term.dof_used for term in self.terms)
-
-    def initial_vector(self, robot: Robot) -> jax.Array:
-        """``[initial method unknowns, robot parameters]``."""
-        unknowns = [term.initial_unknowns() for term in self.terms]
-        head = np.concatenate(unknowns) if unknowns else np.zeros(0)
-        # Assembled in NumPy: one transfer instead of two eager device operations.
-        return jnp.asarray(np.concatenate([head, np.asarray(robot.params)]))
-
-    def split(self, x: jax.Array) -> tuple[list[jax.Array], jax.Array]:
-        """Per-term unknowns and the robot parameters of a stacked unknown vector."""
-        expected = self.n_unknowns + self.structure.n_params
-        if x.shape != (expected,):
-            raise ValueError(
-                f"unknown vector has shape {x.shape}; this problem has {expected} unknowns "
-                f"({self.n_unknowns} method unknowns + {self.structure.n_params} robot "
-                "parameters), in the order of parameter_names"
-            )
-        parts, cursor = [], 0
-        for term in self.terms:
-            parts.append(x[cursor : cursor + term.n_unknowns])
-            cursor += term.n_unknowns
-        return parts, x[cursor:]
-
-    def residuals(self, x: jax.Array) -> jax.Array:
-        """Stacked weighted residuals, shape (n_rows,): the -dY of eq. (3)."""
-        unknowns, params = self.split(x)
-        blocks = [
-            (term.weight[:, None] * term_residual(self.structure, params, u, term)).reshape(-1)
-            for term, u in zip(self.terms, unknowns, strict=True)
-        ]
-        return jnp.concatenate(blocks)
+# ----------------------------------------------------------------------------- builders
 
 
 def _as_joints(joints, n_joints: int, what: str) -> jax.Array:
@@ -381,28 +356,65 @@ def _weights(weight, n: int) -> jax.Array:
     return weight
 
 
+def _tool_indices(robot: Robot, tools, n: int, what: str) -> jax.Array:
+    """Per-configuration tool indices from names or indices (None: the first tool)."""
+    if tools is None:
+        return jnp.zeros(n, dtype=jnp.int32)
+    tools = np.asarray(tools)
+    if tools.shape != (n,):
+        raise ValueError(f"{what}: give one tool per configuration ({n}), not {tools.shape}")
+    if tools.dtype.kind in "iu":
+        index = tools.astype(np.int64)
+        if np.any((index < 0) | (index >= robot.structure.n_tools)):
+            raise ValueError(f"{what}: tool index out of range 0..{robot.structure.n_tools - 1}")
+    else:
+        index = np.array([robot.structure.tool_index(None if t == "" else str(t)) for t in tools])
+    return jnp.asarray(index, dtype=jnp.int32)
+
+
 def _empty_planes():
     return jnp.zeros((0, 10))
 
 
-def _measured_term(method: str, robot: Robot, joints, targets, width: int, weight) -> Term:
+def _measured_term(method, robot, joints, targets, width, weight, tools) -> Term:
     joints = _as_joints(joints, robot.n_joints, f"{method} data")
     targets = np.asarray(targets, dtype=np.float64)
     if targets.shape != (joints.shape[0], width):
         raise ValueError(f"{method} data: targets have shape {targets.shape}; need (n, {width})")
     n = joints.shape[0]
-    labels = jnp.zeros(n, dtype=jnp.int32)
-    return Term(method, joints, jnp.asarray(targets), labels, _empty_planes(), _weights(weight, n))
+    return Term(
+        method,
+        joints,
+        jnp.asarray(targets),
+        jnp.zeros(n, dtype=jnp.int32),
+        _empty_planes(),
+        _weights(weight, n),
+        tools=_tool_indices(robot, tools, n, f"{method} data"),
+    )
 
 
-def position_term(robot: Robot, joints, positions, weight: float = 1.0) -> Term:
-    """Classical calibration data: measured terminal points (n_configs, 3), world frame."""
-    return _measured_term(POSITION, robot, joints, positions, 3, weight)
+def position_term(robot: Robot, joints, positions, weight: float = 1.0, tools=None) -> Term:
+    """Classical calibration data: measured terminal points (n_configs, 3), world frame;
+    ``tools``: per configuration the tool measured (names or indices; default the first)."""
+    return _measured_term(POSITION, robot, joints, positions, 3, weight, tools)
 
 
-def pose_term(robot: Robot, joints, poses, weight: float = 1.0) -> Term:
+def pose_term(robot: Robot, joints, poses, weight: float = 1.0, tools=None) -> Term:
     """Classical calibration data: measured poses (n_configs, 6): x, y, z, rotation vector."""
-    return _measured_term(POSE, robot, joints, poses, 6, weight)
+    return _measured_term(POSE, robot, joints, poses, 6, weight, tools)
+
+
+def distance_term(
+    robot: Robot, joints, lengths, anchor, anchor_known: bool = False, weight=1.0, tools=None
+) -> Term:
+    """Draw-wire / ball-bar data: measured lengths (n_configs,) from the terminal point to an
+    anchor, up to an offset; ``anchor`` = (x, y, z, offset): the start, or the known value."""
+    lengths = np.asarray(lengths, dtype=np.float64).reshape(-1, 1)
+    term = _measured_term(DISTANCE, robot, joints, lengths, 1, weight, tools)
+    anchor = np.asarray(anchor, dtype=np.float64)
+    if anchor.shape != (4,) or not np.all(np.isfinite(anchor)):
+        raise ValueError("distance data: the anchor is x, y, z, offset (four finite numbers)")
+    return dataclasses.replace(term, anchor=jnp.asarray(anchor), anchor_known=anchor_known)
 
 
 def _dense_labels(ids, what: str) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -419,23 +431,25 @@ def _dense_labels(ids, what: str) -> tuple[np.ndarray, tuple[int, ...]]:
 def plane_term(
     robot: Robot,
     joints,
-    planes: dict[int, tuple[np.ndarray, float]],
+    planes: dict,
     unknown: dict[int, bool] | bool,
     plane_ids=None,
     weight: float = 1.0,
+    tools=None,
 ) -> Term:
     """Planar data (method 1 / method 2, eq. 7-12): each configuration touches a plane.
 
     Args:
-        planes: plane id -> (unit normal, offset) with n . x = d: the known plane, or the
-            initial estimate of an unknown one.
+        planes: plane id -> `Plane` (or (unit normal, offset) with n . x = d): the known
+            plane, or the initial estimate of an unknown one.
         unknown: per plane id (or for all), whether its coefficients are identified (method 2)
             or known (method 1).
         plane_ids: per configuration, its plane id (default: all on plane 0).
     """
     joints = _as_joints(joints, robot.n_joints, "plane data")
+    n = joints.shape[0]
     if plane_ids is None:
-        plane_ids = np.zeros(joints.shape[0], dtype=np.int64)
+        plane_ids = np.zeros(n, dtype=np.int64)
     labels, label_ids = _dense_labels(plane_ids, "plane data")
     missing = [p for p in label_ids if p not in planes]
     if missing:
@@ -444,32 +458,25 @@ def plane_term(
         )
     rows, charts = [], []
     for p in label_ids:
-        normal, offset = planes[p]
-        row = plane_row(normal, offset)
-        rows.append(row)
+        plane = Plane.coerce(planes[p])
+        rows.append(plane.row())
         is_unknown = unknown if isinstance(unknown, bool) else unknown.get(p, False)
-        if not is_unknown:
-            charts.append("known")
-        elif abs(row[3]) >= ABC_MIN_DISTANCE:
-            charts.append("abc")
-        else:
-            charts.append("tilt")
+        charts.append(plane.chart(is_unknown))
     return Term(
         PLANE,
         joints,
-        jnp.zeros((joints.shape[0], 0)),
+        jnp.zeros((n, 0)),
         jnp.asarray(labels),
         jnp.asarray(np.stack(rows)),
-        _weights(weight, joints.shape[0]),
+        _weights(weight, n),
+        tools=_tool_indices(robot, tools, n, "plane data"),
         n_labels=len(label_ids),
         label_ids=label_ids,
         charts=tuple(charts),
     )
 
 
-def point_term(robot: Robot, joints, point_ids, weight: float = 1.0) -> Term:
-    """Point-method data (reference [7]): configurations sharing an id meet at one point."""
-    joints = _as_joints(joints, robot.n_joints, "point data")
+def _point_term_arrays(joints, point_ids, weight, tools, distances) -> Term:
     labels, label_ids = _dense_labels(point_ids, "point data")
     counts = np.bincount(labels, minlength=len(label_ids))
     lonely = [label_ids[i] for i in np.flatnonzero(counts < 2)]
@@ -478,47 +485,53 @@ def point_term(robot: Robot, joints, point_ids, weight: float = 1.0) -> Term:
             f"point data: point id {lonely[0]} has a single configuration; each point needs "
             "at least two configurations reaching it"
         )
-    size = joints.shape[0] // len(label_ids)
+    n = joints.shape[0]
+    size = n // len(label_ids)
     contiguous = np.array_equal(labels, np.repeat(np.arange(len(label_ids)), size))
+    pairs, lengths = [], []
+    for (a, b), length in (distances or {}).items():
+        for p in (a, b):
+            if p not in label_ids:
+                raise ValueError(
+                    f"--distance names point {p}, which the point data do not have; its ids "
+                    f"are {', '.join(str(i) for i in label_ids[:20])}"
+                )
+        if a == b:
+            raise ValueError(f"--distance {a},{b}: a distance needs two different points")
+        if not (np.isfinite(length) and length > 0):
+            raise ValueError(f"--distance {a},{b},{length}: the length must be positive")
+        pairs.append((label_ids.index(a), label_ids.index(b)))
+        lengths.append(float(length))
     return Term(
         POINT,
-        joints,
-        jnp.zeros((joints.shape[0], 0)),
+        jnp.asarray(joints),
+        jnp.zeros((n, 0)),
         jnp.asarray(labels),
         _empty_planes(),
-        _weights(weight, joints.shape[0]),
+        jnp.asarray(weight),
+        tools=jnp.asarray(tools, dtype=jnp.int32),
+        lengths=jnp.asarray(np.array(lengths, dtype=np.float64)),
         n_labels=len(label_ids),
         label_ids=label_ids,
         group_size=size if contiguous else 0,
+        pairs=tuple(pairs),
     )
 
 
-def fit_plane_eq12(points) -> tuple[float, float, float]:
-    """Initial plane coefficients by eq. (12): least squares of [P] (a, b, c)^T = -1.
+def point_term(
+    robot: Robot, joints, point_ids, weight: float = 1.0, tools=None, distances=None
+) -> Term:
+    """Point-method data (reference [7]): configurations sharing an id meet at one point.
 
-    Ill-posed for a plane through the world origin; `fit_plane` handles that case.
+    ``distances``: {(id_a, id_b): metres} known distances between points (INTERFACE.md
+    section 9), which make the scale identifiable.
     """
-    points = np.asarray(points, dtype=np.float64)
-    coeffs, *_ = np.linalg.lstsq(points, -np.ones(points.shape[0]), rcond=None)
-    return tuple(float(c) for c in coeffs)
-
-
-def fit_plane(points) -> tuple[np.ndarray, float]:
-    """Nearest plane to points (unit normal, offset): eq. (12) when the plane has the
-    paper's form far from the origin, otherwise the orthogonal (total) least-squares plane."""
-    points = np.asarray(points, dtype=np.float64)
-    if points.shape[0] < 3:
-        raise ValueError("need at least three points to fit a plane")
-    centroid = points.mean(axis=0)
-    _, singular, vt = np.linalg.svd(points - centroid, full_matrices=False)
-    if singular[1] < 1e-9 * max(singular[0], 1e-300):
-        raise ValueError("the terminal points are collinear: they do not define a plane")
-    normal = vt[-1]
-    offset = float(normal @ centroid)
-    if offset < 0:
-        normal, offset = -normal, -offset
-    if offset >= ABC_MIN_DISTANCE:
-        a, b, c = fit_plane_eq12(points)
-        if math.isfinite(a + b + c):
-            return plane_from_abc(a, b, c)
-    return normal, offset
+    joints = _as_joints(joints, robot.n_joints, "point data")
+    n = joints.shape[0]
+    return _point_term_arrays(
+        np.asarray(joints),
+        point_ids,
+        np.asarray(_weights(weight, n)),
+        np.asarray(_tool_indices(robot, tools, n, "point data")),
+        distances,
+    )

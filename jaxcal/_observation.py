@@ -11,7 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._measurements import Problem
+from ._problem import Problem
+from ._runtime import require_x64
 
 
 @jax.jit
@@ -26,6 +27,7 @@ def observation_matrix(problem: Problem, x=None, robot=None) -> jax.Array:
         problem: the data terms and robot structure.
         x: stacked unknowns ``[method unknowns, robot parameters]``; or give ``robot``.
     """
+    require_x64("observation_matrix")
     if x is None:
         if robot is None:
             raise ValueError("give either x (stacked unknowns) or robot")

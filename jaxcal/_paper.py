@@ -8,41 +8,50 @@ each from the rank analysis of W at random configurations satisfying the method'
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-import numpy as np
+from ._bundled import bundled_robot_path
+from ._cli_common import print_json
 
-METHODS = (
-    ("position", "classical, position"),
-    ("point", "point method [7]"),
-    ("plane-known", "known plane"),
-    ("plane-unknown", "unknown plane"),
-)
+METHODS = ("position", "point", "plane-known", "plane-unknown")
 
 
 def default_robot_path() -> Path:
-    path = Path(__file__).resolve().parent.parent / "configs" / "puma560.toml"
-    if not path.exists():
-        raise ValueError(
-            f"{path}: bundled PUMA 560 file not found; pass --robot configs/puma560.toml"
-        )
-    return path
+    return bundled_robot_path("puma560")
 
 
 def analyse_methods(robot, seed: int = 0) -> dict:
     """method -> Identifiability, for the four methods of Section IV."""
+    import numpy as np
+
     from ._calibrate import structural_identifiability
-    from ._measurements import Problem
-    from .cli import _template_term
+    from ._methods import Context, get_method
+    from ._problem import Problem
 
     results = {}
-    for method, _ in METHODS:
+    for name in METHODS:
         rng = np.random.default_rng(seed)
-        term = _template_term(robot, method, {}, 1, rng)
+        term = get_method(name).template_term(robot, Context(), rng)
         problem = Problem(robot.structure, (term,))
-        results[method] = structural_identifiability(robot, problem, seed=seed)
+        results[name] = structural_identifiability(robot, problem, seed=seed)
     return results
+
+
+def add_command(sub) -> None:
+    p = sub.add_parser("paper-example", help="the paper's Section IV identifiability example")
+    p.add_argument("--robot", default=None, help="robot file (default: the bundled PUMA 560)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=run)
+
+
+# Column labels of the table, in the paper's words.
+LABELS = {
+    "position": "classical, position",
+    "point": "point method [7]",
+    "plane-known": "known plane",
+    "plane-unknown": "unknown plane",
+}
 
 
 def run(args) -> int:
@@ -52,33 +61,33 @@ def run(args) -> int:
     robot = load_robot(path)
     results = analyse_methods(robot, args.seed)
     if args.json:
-        doc = {method: results[method].to_json(method) for method, _ in METHODS}
-        print(json.dumps(doc, indent=2))
+        print_json({method: results[method].to_json(method) for method in METHODS})
         return 0
     names = robot.parameter_names
     print(
         f"{robot.name} ({path.name}): {len(names)} robot parameters; non-identifiable "
         "parameters by method (x), from QR of W at random configurations"
     )
-    header = f"{'parameter':>10} " + " ".join(f"{label:>18}" for _, label in METHODS)
+    labels = [LABELS[m] for m in METHODS]
+    header = f"{'parameter':>10} " + " ".join(f"{label:>18}" for label in labels)
     print(header)
     for name in names:
         marks = " ".join(
-            f"{'x' if name in results[m].non_identifiable else '.':>18}" for m, _ in METHODS
+            f"{'x' if name in results[m].non_identifiable else '.':>18}" for m in METHODS
         )
         if "x" in marks:
             print(f"{name:>10} {marks}")
     counts = " ".join(
-        f"{sum(n in results[m].non_identifiable for n in names):>18}" for m, _ in METHODS
+        f"{sum(n in results[m].non_identifiable for n in names):>18}" for m in METHODS
     )
     print(f"{'count':>10} {counts}")
-    ranks = " ".join(f"{results[m].rank:>18}" for m, _ in METHODS)
+    ranks = " ".join(f"{results[m].rank:>18}" for m in METHODS)
     print(f"{'rank':>10} {ranks}")
     plane = results["plane-unknown"]
     coefficients = [n for n in plane.parameters if n.startswith("plane")]
     status = "identifiable" if all(c in plane.identifiable for c in coefficients) else "NOT all"
     print(f"unknown plane coefficients {', '.join(coefficients)}: {status}")
-    for method, label in METHODS:
+    for method, label in zip(METHODS, labels, strict=True):
         relations = [(k, v) for k, v in results[method].regrouping.items() if v]
         print(f"\n{label}: regrouping (base value = own value + coefficient x dropped)")
         for kept, relation in relations:

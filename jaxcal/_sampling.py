@@ -31,15 +31,22 @@ def random_joints(robot: Robot, n: int, rng: np.random.Generator, margin: float 
     return rng.uniform(low, high, size=(n, robot.n_joints))
 
 
-def _points(structure: RobotStructure, params, joints):
+def _points(structure: RobotStructure, params, joints, tools=None):
     """Terminal points (N, 3) of readings (N, n). The frame form: measured faster than the
-    point form here, where the derivatives wanted are by the few joints, not the parameters."""
-    return chain(structure, params, joints.T)[3].T
+    point form here, where the derivatives wanted are by the few joints, not the parameters.
+    ``tools``: None or per-configuration tool indices (used when the robot has several)."""
+    return chain(structure, params, joints.T, _per_row(structure, tools))[3].T
 
 
-def _point_jacobian(structure, params, joints):
+def _per_row(structure: RobotStructure, tools):
+    """Per-row tool indices only where the robot has several tools (None compiles no
+    selection)."""
+    return tools if tools is not None and structure.n_tools > 1 else None
+
+
+def _point_jacobian(structure, params, joints, tools=None):
     """Terminal points (3, N) and dP/dq as a list over joints of (3, N) columns."""
-    return point_and_joint_jacobian(structure, params, joints.T)
+    return point_and_joint_jacobian(structure, params, joints.T, _per_row(structure, tools))
 
 
 def wrap_revolute(structure: RobotStructure, joints, low):
@@ -52,14 +59,14 @@ def wrap_revolute(structure: RobotStructure, joints, low):
 
 @partial(jax.jit, static_argnums=0, static_argnames="steps")
 def _project_to_planes(
-    structure, params, joints, normals, offsets, low, steps=_PROJECTION_STEPS
+    structure, params, joints, normals, offsets, low, tools=None, steps=_PROJECTION_STEPS
 ):
     """Pull each configuration onto its plane n_i . P = d_i by minimum-norm Newton steps
     (elementwise over the batch: no per-configuration small matrix products)."""
     n = normals.T  # (3, N)
 
     def step(q, _):
-        p, columns = _point_jacobian(structure, params, q)
+        p, columns = _point_jacobian(structure, params, q, tools)
         c = n[0] * p[0] + n[1] * p[1] + n[2] * p[2] - offsets
         g = [n[0] * col[0] + n[1] * col[1] + n[2] * col[2] for col in columns]
         g2 = sum(gj * gj for gj in g)
@@ -68,18 +75,20 @@ def _project_to_planes(
 
     joints, _ = jax.lax.scan(step, joints, None, length=steps)
     joints = wrap_revolute(structure, joints, low)
-    p = _points(structure, params, joints)
+    p = _points(structure, params, joints, tools)
     return joints, jnp.sum(normals * p, axis=-1) - offsets
 
 
 @partial(jax.jit, static_argnums=0, static_argnames="steps")
-def _project_to_points(structure, params, joints, targets, low, steps=_PROJECTION_STEPS):
+def _project_to_points(
+    structure, params, joints, targets, low, tools=None, steps=_PROJECTION_STEPS
+):
     """Pull each configuration's terminal point onto its target by damped pseudo-inverse
     steps q <- q - J^T (J J^T + mu I)^-1 e, the 3x3 solve written out by cofactors."""
     t = targets.T
 
     def step(q, _):
-        p, columns = _point_jacobian(structure, params, q)
+        p, columns = _point_jacobian(structure, params, q, tools)
         e = [p[k] - t[k] for k in range(3)]
         a = [
             [sum(col[i] * col[k] for col in columns) + (1e-9 if i == k else 0.0) for k in range(3)]
@@ -101,7 +110,7 @@ def _project_to_points(structure, params, joints, targets, low, steps=_PROJECTIO
 
     joints, _ = jax.lax.scan(step, joints, None, length=steps)
     joints = wrap_revolute(structure, joints, low)
-    err = _points(structure, params, joints) - targets
+    err = _points(structure, params, joints, tools) - targets
     return joints, jnp.sqrt(jnp.sum(err**2, axis=-1))
 
 
@@ -145,6 +154,7 @@ def joints_on_planes(
     tol: float = 1e-12,
     max_rounds: int = 20,
     shifts=None,
+    tools=None,
 ) -> np.ndarray:
     """``n`` joint readings whose terminal point lies on its plane (n . P = d, to ``tol`` m).
 
@@ -156,6 +166,7 @@ def joints_on_planes(
     offsets = np.atleast_1d(np.asarray(offsets, dtype=np.float64))
     plane_index = np.zeros(n, dtype=int) if plane_index is None else np.asarray(plane_index)
     shifts = np.zeros(n) if shifts is None else np.asarray(shifts, dtype=np.float64)
+    tools = np.zeros(n, dtype=np.int32) if tools is None else np.asarray(tools, dtype=np.int32)
 
     def project(idx, start):
         q, gap = _project_to_planes(
@@ -165,6 +176,7 @@ def joints_on_planes(
             jnp.asarray(normals[plane_index[idx]]),
             jnp.asarray(offsets[plane_index[idx]] + shifts[idx]),
             jnp.asarray(robot.joint_bounds()[0]),
+            jnp.asarray(tools[idx]),
         )
         return np.asarray(q), np.abs(np.asarray(gap)) <= tol
 
@@ -184,11 +196,14 @@ def joints_meeting(
     rng: np.random.Generator,
     tol: float = 1e-12,
     max_rounds: int = 20,
+    tools=None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``per_point`` configurations reaching each target point; returns (joints, point ids)."""
+    """``per_point`` configurations reaching each target point; returns (joints, point ids).
+    ``tools``: per configuration (in the output's order) the tool that reaches the point."""
     targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
     n = targets.shape[0] * per_point
     point_ids = np.repeat(np.arange(targets.shape[0]), per_point)
+    tools = np.zeros(n, dtype=np.int32) if tools is None else np.asarray(tools, dtype=np.int32)
 
     def project(idx, start):
         q, gap = _project_to_points(
@@ -197,6 +212,7 @@ def joints_meeting(
             jnp.asarray(start),
             jnp.asarray(targets[point_ids[idx]]),
             jnp.asarray(robot.joint_bounds()[0]),
+            jnp.asarray(tools[idx]),
         )
         return np.asarray(q), np.asarray(gap) <= tol
 
@@ -209,14 +225,18 @@ def joints_meeting(
     return found, point_ids
 
 
-def terminal_points(robot: Robot, joints) -> np.ndarray:
-    """Terminal points (N, 3) as NumPy, for host-side set-up work."""
-    return np.asarray(_points_jit(robot.structure, robot.params, jnp.asarray(joints)))
+def terminal_points(robot: Robot, joints, tools=None) -> np.ndarray:
+    """Terminal points (N, 3) as NumPy, for host-side set-up work (``tools``: per
+    configuration tool indices, default the first tool)."""
+    joints = jnp.asarray(joints)
+    if tools is not None:
+        tools = jnp.asarray(tools, dtype=jnp.int32)
+    return np.asarray(_points_jit(robot.structure, robot.params, joints, tools))
 
 
 @partial(jax.jit, static_argnums=0)
-def _points_jit(structure, params, joints):
-    return _points(structure, params, joints)
+def _points_jit(structure, params, joints, tools):
+    return _points(structure, params, joints, tools)
 
 
 def generic_plane(robot: Robot, rng: np.random.Generator) -> tuple[np.ndarray, float]:

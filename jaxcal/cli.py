@@ -1,175 +1,145 @@
-"""The `jaxcal` command line (INTERFACE.md section 5).
+"""The `jaxcal` command line (INTERFACE.md sections 5 and 7-13).
 
 A user mistake prints one line ``jaxcal: error: ...`` on stderr and exits with status 2. A
-calibration that ran but did not converge writes its outputs (with the status in the report)
-and exits with status 1.
+calibration that ran but did not converge (or ended implausible) writes its outputs (with the
+status in the report) and exits with status 1.
+
+This module only reads options, calls the library and prints; the commands with more to them
+live in their own modules (`_demo`, `_paper`, `_sweep`, ...), which share `_cli_common`.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import dataclasses
 import math
 import os
 import sys
-from pathlib import Path
 
 import numpy as np
 
-EXIT_USAGE = 2
-EXIT_NOT_CONVERGED = 1
+from ._cli_common import (
+    EXIT_NOT_CONVERGED,
+    EXIT_USAGE,
+    Parser,
+    UsageError,
+    check_outputs,
+    check_seed,
+    command_line,
+    floats,
+    names_list,
+    positive,
+    print_json,
+    write_json,
+)
 
 
-class UsageError(ValueError):
-    """A mistake in the command line itself."""
+def _planes(specs):
+    from ._planes import parse_planes
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump
-        raise UsageError(
-            f"{message} (see 'jaxcal {self.prog.split()[-1]} --help')"
-            if " " in self.prog
-            else message
-        )
-
-
-def _floats(text: str, what: str, counts: tuple[int, ...]) -> list[float]:
     try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise UsageError(f"{what} {text!r} is not a comma-separated list of numbers") from None
-    if len(values) not in counts:
-        expected = " or ".join(str(c) for c in counts)
-        raise UsageError(f"{what} {text!r} has {len(values)} numbers; give {expected}")
-    if not all(math.isfinite(v) for v in values):
-        raise UsageError(f"{what} {text!r} has a non-finite number")
-    return values
+        return parse_planes(specs)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
 
 
-def parse_planes(specs: list[str] | None) -> dict[int, tuple[np.ndarray, float]]:
-    """``--plane`` values: ``a,b,c`` (the paper's a x + b y + c z + 1 = 0) or ``nx,ny,nz,d``
-    (n . x = d), optionally prefixed ``ID:``; without ids they are planes 0, 1, 2, ..."""
-    from ._measurements import plane_from_abc
-
-    planes = {}
-    for k, spec in enumerate(specs or []):
-        plane_id = k
-        if ":" in spec:
-            head, spec = spec.split(":", 1)
-            try:
-                plane_id = int(head)
-            except ValueError:
-                raise UsageError(f"--plane id {head!r} is not an integer") from None
-        values = _floats(spec, "--plane", (3, 4))
-        if plane_id in planes:
-            raise UsageError(f"--plane gives plane {plane_id} twice")
-        if len(values) == 3:
-            planes[plane_id] = plane_from_abc(*values)
-        else:
-            normal = np.array(values[:3])
-            norm = float(np.linalg.norm(normal))
-            if norm < 1e-12:
-                raise UsageError(
-                    f"--plane {spec!r} has a zero normal; give nx,ny,nz,d with a nonzero normal"
-                )
-            planes[plane_id] = (normal / norm, values[3] / norm)
-    return planes
+def _distances(specs) -> dict:
+    """``--distance A,B,L`` values: {(A, B): L}."""
+    out = {}
+    for spec in specs or []:
+        parts = spec.split(",")
+        if len(parts) != 3:
+            raise UsageError(f"--distance {spec!r}: give A,B,L (two point ids and metres)")
+        try:
+            a, b = int(parts[0]), int(parts[1])
+            length = float(parts[2])
+        except ValueError:
+            raise UsageError(
+                f"--distance {spec!r}: A and B are integer point ids, L a length in metres"
+            ) from None
+        if a == b:
+            raise UsageError(f"--distance {spec!r}: a distance needs two different points")
+        if not (math.isfinite(length) and length > 0):
+            raise UsageError(f"--distance {spec!r}: the length must be positive (metres)")
+        key = (min(a, b), max(a, b))
+        if key in out:
+            raise UsageError(f"--distance gives points {a} and {b} twice")
+        out[key] = length
+    return out
 
 
-def _check_seed(seed) -> None:
-    if seed is not None and not 0 <= seed < 2**32:
-        raise UsageError(f"--seed {seed} is out of range; give an integer from 0 to 2**32 - 1")
+def _context(args, n_generic_planes: int = 1):
+    from ._methods import Context
+
+    anchor = None
+    if getattr(args, "anchor", None):
+        values = floats(args.anchor, "--anchor", (3, 4))
+        anchor = tuple(values + [0.0] * (4 - len(values)))
+    return Context(
+        planes=_planes(getattr(args, "plane", None)),
+        n_generic_planes=n_generic_planes,
+        distances=_distances(getattr(args, "distance", None)),
+        anchor=anchor,
+        anchor_known=anchor is not None,
+    )
 
 
-def _positive(value: float, option: str) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise UsageError(f"{option} {value} must be a positive finite number")
+def _method(name: str):
+    from ._methods import get_method
 
-
-def _prefer(text: str | None):
-    return [p.strip() for p in text.split(",") if p.strip()] if text else None
-
-
-def _check_outputs(inputs: list[str], outputs: list[str | None], force: bool) -> None:
-    """Never overwrite an input; replace an existing output only with --force."""
-    resolved_inputs = {Path(p).resolve() for p in inputs if p}
-    seen = set()
-    for out in outputs:
-        if not out:
-            continue
-        target = Path(out).resolve()
-        if target in resolved_inputs:
-            raise UsageError(f"{out}: is also an input file; write the output elsewhere")
-        if target in seen:
-            raise UsageError(f"{out}: named for two outputs; give each output its own file")
-        seen.add(target)
-        if target.is_dir():
-            raise UsageError(f"{out}: is a directory; give a file name")
-        if target.exists() and not force:
-            raise UsageError(f"{out}: already exists; pass --force to replace it")
-        if not target.parent.is_dir():
-            raise UsageError(f"{out}: folder {target.parent} does not exist; create it first")
-
-
-def _write_json(path: str, doc: dict) -> None:
-    from ._files import write_text_atomic
-
-    write_text_atomic(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
-
-
-def _json_safe(value):
-    """NaN and inf become null, so the JSON is standard."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    return value
+    return get_method(name)
 
 
 # ----------------------------------------------------------------------------- identifiable
 
 
-def _template_term(robot, method: str, planes, n_generic_planes: int, rng):
-    """A term of ``method`` whose planes (if any) are given or generic; its joints are unused."""
-    from ._measurements import plane_term, point_term, pose_term, position_term
-    from ._sampling import generic_plane
+def _analysis(robot, method, context, args, fixed=(), analyse=True):
+    """(template problem, its structural identifiability) for ``method`` with every tool."""
+    from ._calibrate import structural_identifiability
+    from ._problem import Problem
 
-    dummy = np.zeros((2, robot.n_joints))
-    if method == "position":
-        return position_term(robot, dummy, np.zeros((2, 3)))
-    if method == "pose":
-        return pose_term(robot, dummy, np.zeros((2, 6)))
-    if method == "point":
-        return point_term(robot, dummy, [0, 0])
-    if not planes:
-        planes = {p: generic_plane(robot, rng) for p in range(n_generic_planes)}
-    ids = sorted(planes)
-    joints = np.zeros((len(ids), robot.n_joints))
-    return plane_term(robot, joints, planes, unknown=method == "plane-unknown", plane_ids=ids)
+    rng = np.random.default_rng(args.seed)
+    term = method.template_term(robot, context, rng, tools=tuple(range(robot.structure.n_tools)))
+    problem = Problem(robot.structure, (term,))
+    if not analyse:
+        return problem, None
+    return problem, structural_identifiability(
+        robot,
+        problem,
+        n_configs=args.configs,
+        seed=args.seed,
+        prefer=names_list(args.prefer),
+        fixed=fixed,
+    )
 
 
 def cmd_identifiable(args) -> int:
-    from ._calibrate import structural_identifiability
-    from ._measurements import Problem
+    from ._priors import fixed_names
     from ._robot_io import load_robot
 
-    _check_seed(args.seed)
+    check_seed(args.seed)
     if args.configs is not None and not 3 <= args.configs <= 1_000_000:
         raise UsageError("--configs must be between 3 and 1000000")
     if args.planes < 1:
         raise UsageError("--planes must be at least 1")
     robot = load_robot(args.robot)
-    rng = np.random.default_rng(args.seed)
-    term = _template_term(robot, args.method, parse_planes(args.plane), args.planes, rng)
-    problem = Problem(robot.structure, (term,))
-    result = structural_identifiability(
-        robot, problem, n_configs=args.configs, seed=args.seed, prefer=_prefer(args.prefer)
-    )
+    method = _method(args.method)
+    context = _context(args, args.planes)
+    template, _ = _analysis(robot, method, context, args, analyse=False)
+    fixed = fixed_names(template.parameter_names, robot.parameter_names, args.free, args.fix)
+    _, result = _analysis(robot, method, context, args, fixed)
     doc = result.to_json(args.method)
+    scale_note = None
+    if context.distances:
+        plain = _analysis(robot, method, dataclasses.replace(context, distances={}), args, fixed)[1]
+        doc["scale_identifiable"] = result.rank > plain.rank
+        doc["rank_without_distances"] = plain.rank
+        scale_note = (
+            f"the known distances make the scale identifiable (rank {plain.rank} -> {result.rank})"
+            if result.rank > plain.rank
+            else "the known distances add no identifiable combination"
+        )
     if args.json:
-        print(json.dumps(_json_safe(doc), indent=2))
+        print_json(doc)
         return 0
     print(
         f"{robot.name}: method {args.method}, {len(result.parameters)} parameters, "
@@ -180,6 +150,8 @@ def cmd_identifiable(args) -> int:
         f"non-identifiable ({len(result.non_identifiable)}): "
         f"{', '.join(result.non_identifiable) or '-'}"
     )
+    if result.fixed:
+        print(f"fixed by --free/--fix ({len(result.fixed)}): {', '.join(result.fixed)}")
     if result.no_effect:
         print(f"  of which without any effect: {', '.join(result.no_effect)}")
     for kept, relation in result.regrouping.items():
@@ -193,47 +165,12 @@ def cmd_identifiable(args) -> int:
         f"rank tolerance {result.rank_tol:g} on unit columns: smallest kept sine "
         f"{kept_min:.3g}, largest dropped {dropped_max:.3g}"
     )
+    if scale_note:
+        print(scale_note)
     return 0
 
 
 # ----------------------------------------------------------------------------- calibrate
-
-
-def build_term(robot, dataset, method: str, planes, weight: float = 1.0):
-    """The residual term of a loaded data set (planes: --plane values, or fitted by eq. 12)."""
-    from ._calibrate import plane_start_from_points
-    from ._measurements import plane_term, point_term, pose_term, position_term
-
-    if method == "position":
-        return position_term(robot, dataset.joints, dataset.targets, weight)
-    if method == "pose":
-        return pose_term(robot, dataset.joints, dataset.targets, weight)
-    if method == "point":
-        return point_term(robot, dataset.joints, dataset.ids, weight)
-    ids = dataset.ids if dataset.ids is not None else np.zeros(dataset.n_configs, dtype=int)
-    if method == "plane-known":
-        missing = sorted(set(int(i) for i in ids) - set(planes))
-        if missing:
-            raise UsageError(
-                f"plane-known needs the coefficients of plane {missing[0]}: pass "
-                f"--plane={missing[0]}:a,b,c (or nx,ny,nz,d)"
-            )
-        return plane_term(
-            robot, dataset.joints, planes, unknown=False, plane_ids=ids, weight=weight
-        )
-    fitted = plane_start_from_points(robot, dataset.joints, ids)
-    start = {p: planes.get(p, fitted[p]) for p in fitted}
-    return plane_term(robot, dataset.joints, start, unknown=True, plane_ids=ids, weight=weight)
-
-
-def _term_of_file(path, robot, dataset, method, planes, weight):
-    """`build_term`, with problems found in the data (not the options) naming the file."""
-    try:
-        return build_term(robot, dataset, method, planes, weight)
-    except UsageError:
-        raise
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
 
 
 def _parse_extra(spec: str) -> tuple[str, str, float]:
@@ -243,52 +180,128 @@ def _parse_extra(spec: str) -> tuple[str, str, float]:
         raise UsageError(f"--add {spec!r}: give METHOD:FILE or METHOD:FILE:WEIGHT")
     weight = 1.0
     if len(parts) == 3:
-        weight = _floats(parts[2], "--add weight", (1,))[0]
+        weight = floats(parts[2], "--add weight", (1,))[0]
         if weight <= 0:
             raise UsageError(f"--add {spec!r}: the weight must be positive")
     return parts[0], parts[1], weight
 
 
+def _load_terms(args, robot, method_names_files, context):
+    """Terms of the data files [(method, path, weight)]; problems found in the data (not the
+    options) name the file."""
+    from ._data import load_data
+
+    terms = []
+    for name, path, weight in method_names_files:
+        method = _method(name)
+        dataset = load_data(
+            path, robot, name, args.joint_unit, check_joints=not args.no_joint_check
+        )
+        try:
+            terms.append(method.build_term(robot, dataset, context, weight))
+        except UsageError:
+            raise
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
+    return terms
+
+
+def _prior(args):
+    from ._priors import PriorSpec
+
+    if not args.prior:
+        return None
+    try:
+        return PriorSpec.parse(args.prior)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _plausibility(args):
+    from ._priors import Plausibility
+
+    try:
+        return Plausibility.parse(args.plausible)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
 def cmd_calibrate(args) -> int:
     from ._calibrate import calibrate
-    from ._data import _check_method, load_data
+    from ._files import json_safe
     from ._robot_io import load_robot, save_robot
     from ._solvers import SolverOptions
+    from ._validate import split_holdout, validate
 
-    _check_seed(args.seed)
-    _positive(args.weight, "--weight")
+    check_seed(args.seed)
+    positive(args.weight, "--weight")
+    if args.noise is not None:
+        positive(args.noise, "--noise")
     extras = [_parse_extra(s) for s in (args.add or [])]
+    for name, _, _ in extras:
+        _method(name)
     inputs = [args.robot, args.data] + [e[1] for e in extras]
-    _check_outputs(inputs, [args.out, args.report], args.force)
-    robot = load_robot(args.robot)
-    planes = parse_planes(args.plane)
-    dataset = load_data(args.data, robot, args.method, args.joint_unit)
-    terms = [_term_of_file(args.data, robot, dataset, args.method, planes, args.weight)]
-    for method, path, weight in extras:
-        _check_method(method)
-        data = load_data(path, robot, method, args.joint_unit)
-        terms.append(_term_of_file(path, robot, data, method, planes, weight))
+    check_outputs(inputs, [args.out, args.report, getattr(args, "html", None)], args.force)
     if args.max_iterations < 1:
         raise UsageError("--max-iterations must be at least 1")
+    prior = _prior(args)
+    plausible = _plausibility(args)
+    robot = load_robot(args.robot)
+    context = _context(args)
+    sources = [(args.method, args.data, args.weight)] + extras
+    terms = _load_terms(args, robot, sources, context)
+    held = None
+    if args.holdout is not None:
+        rng = np.random.default_rng(args.seed)
+        terms, held = split_holdout(terms, args.holdout, rng)
     options = SolverOptions(max_iterations=args.max_iterations)
     result = calibrate(
         robot,
         terms,
         solver=args.solver,
         options=options,
-        prefer=_prefer(args.prefer),
+        prefer=names_list(args.prefer),
         seed=args.seed,
         loss=args.loss,
         allow_weak_data=args.allow_weak_data,
+        free=args.free,
+        fix=args.fix,
+        prior=prior,
+        noise=args.noise,
+        plausible=plausible,
     )
-    report = result.report(
-        args.method if not extras else "+".join([args.method] + [e[0] for e in extras])
-    )
+    method_label = "+".join([args.method] + [e[0] for e in extras])
+    report = result.report(method_label)
+    if held is not None:
+        unknowns, _ = result.problem.split(result.x)
+        check = validate(result.robot, held, unknowns=[np.asarray(u) for u in unknowns])
+        before = validate(robot, held, unknowns=None)
+        report["holdout"] = {
+            "fraction": args.holdout,
+            "seed": args.seed,
+            "n_configs": check["n_configs"],
+            "mean": check["mean"],
+            "rms": check["rms"],
+            "median": check["median"],
+            "p95": check["p95"],
+            "max": check["max"],
+            "nominal_mean": before["mean"],
+            "nominal_rms": before["rms"],
+        }
     report["robot"] = str(args.robot)
     report["data"] = [str(p) for p in inputs[1:]]
+    report["calibrated_robot"] = str(args.out)
+    report["command"] = getattr(args, "command_line", None)
+    from . import __version__
+
+    report["version"] = __version__
     save_robot(result.robot, args.out)
     if args.report:
-        _write_json(args.report, _json_safe(report))
+        write_json(args.report, report)
+    if getattr(args, "html", None):
+        from ._report_cli import write_calibration_html
+
+        write_calibration_html(json_safe(report), args.html, report["command"] or "")
     _print_calibration(result, report)
     if not result.converged:
         print(f"jaxcal: warning: {result.message}", file=sys.stderr)
@@ -303,20 +316,37 @@ def _print_calibration(result, report) -> None:
         f"{report['n_rows']} rows, rank {report['rank']}, "
         f"condition {report['condition_number']:.3g}"
     )
-    print(
-        f"residual RMS {report['rms_before']:.6g} -> {report['rms_after']:.6g} "
-        f"(sigma {report['sigma']:.3g})"
+    noise = report.get("noise")
+    noise_text = (
+        f"noise {noise:.3g} ({report['noise_source']})"
+        if noise is not None and report.get("noise_source") != "residuals"
+        else f"sigma {report['sigma']:.3g}"
     )
-    print(f"{'parameter':>14} {'nominal':>14} {'estimate':>14} {'std':>11} {'std %':>8}")
+    print(f"residual RMS {report['rms_before']:.6g} -> {report['rms_after']:.6g} ({noise_text})")
+    if "holdout" in report:
+        h = report["holdout"]
+        print(
+            f"held out {h['n_configs']} configurations: mean {h['nominal_mean']:.6g} -> "
+            f"{h['mean']:.6g}, rms {h['nominal_rms']:.6g} -> {h['rms']:.6g}, "
+            f"max {h['max']:.6g}"
+        )
+    has_prior = any("prior_std" in e for e in report["identified"].values())
+    header = f"{'parameter':>14} {'nominal':>14} {'estimate':>14} {'std':>11} {'std %':>8}"
+    print(header + (f" {'prior':>10} {'data':>5}" if has_prior else ""))
     for name, entry in report["identified"].items():
         rel = entry["relative_std_percent"]
         rel_text = f"{rel:8.3g}" if rel is not None and math.isfinite(rel) else "       -"
-        print(
+        line = (
             f"{name:>14} {entry['nominal']:14.8g} {entry['estimate']:14.8g} "
             f"{entry['std']:11.3g} {rel_text}"
         )
+        if "prior_std" in entry:
+            line += f" {entry['prior_std']:10.3g} {entry['data_share']:5.2f}"
+        print(line)
     if report["non_identifiable"]:
         print(f"non-identifiable (kept at nominal): {', '.join(report['non_identifiable'])}")
+    if report.get("fixed"):
+        print(f"fixed (--free/--fix): {', '.join(report['fixed'])}")
     for plane in report["planes"]:
         kind = "known" if plane["known"] else "identified"
         if plane["a"] is not None:
@@ -330,6 +360,12 @@ def _print_calibration(result, report) -> None:
                 f"plane {plane['id']} ({kind}): normal=({n[0]:.8g}, {n[1]:.8g}, {n[2]:.8g}) "
                 f"offset={plane['offset']:.10g}"
             )
+    for anchor in report.get("anchors", []):
+        print(
+            f"anchor ({'known' if anchor['known'] else 'identified'}): "
+            f"({anchor['x']:.6g}, {anchor['y']:.6g}, {anchor['z']:.6g}), "
+            f"offset {anchor['offset']:.6g}"
+        )
     if report["downweighted"]:
         rows = ", ".join(
             f"{d['configuration']} ({d['weight']:.2g})" for d in report["downweighted"][:20]
@@ -346,18 +382,52 @@ def _print_calibration(result, report) -> None:
         )
 
 
+# ----------------------------------------------------------------------------- validate
+
+
+def cmd_validate(args) -> int:
+    from ._robot_io import load_robot
+    from ._validate import validate
+
+    robot = load_robot(args.robot)
+    context = _context(args)
+    terms = _load_terms(args, robot, [(args.method, args.data, 1.0)], context)
+    doc = validate(robot, terms, method=args.method)
+    doc["robot"] = str(args.robot)
+    doc["data"] = str(args.data)
+    if args.json:
+        print_json({k: v for k, v in doc.items() if k != "sizes" or args.sizes})
+        return 0
+    print(
+        f"{robot.name} on {args.data} ({args.method}, {doc['n_configs']} configurations): "
+        f"mean {doc['mean']:.6g} m, rms {doc['rms']:.6g}, median {doc['median']:.6g}, "
+        f"p95 {doc['p95']:.6g}, max {doc['max']:.6g}"
+    )
+    if "orientation_rms" in doc:
+        print(
+            f"orientation: rms {doc['orientation_rms']:.6g} rad, max {doc['orientation_max']:.6g}"
+        )
+    for tool, entry in doc.get("by_tool", {}).items():
+        print(f"  tool {tool}: {entry['n_configs']} rows, mean {entry['mean']:.6g} m")
+    for pair in doc["point_distances"]:
+        print(
+            f"  points {pair['a']}-{pair['b']}: {pair['distance']:.6g} m "
+            f"(known {pair['known']:.6g}, error {pair['error']:+.3g})"
+        )
+    return 0
+
+
 # ----------------------------------------------------------------------------- simulate
 
 
 def cmd_simulate(args) -> int:
-    from ._data import _check_method, save_data
-    from ._measurements import abc_from_plane
+    from ._data import save_data
     from ._robot_io import load_robot, save_robot
     from ._simulate import ErrorScale, Noise, perturb, simulate_data
 
-    _check_method(args.method)
-    _check_outputs([args.robot], [args.out, args.truth], args.force)
-    _check_seed(args.seed)
+    method = _method(args.method)
+    check_outputs([args.robot], [args.out, args.truth], args.force)
+    check_seed(args.seed)
     if not 1 <= args.configs <= 1_000_000:
         raise UsageError("--configs must be between 1 and 1000000")
     if args.group_size < 2:
@@ -367,11 +437,11 @@ def cmd_simulate(args) -> int:
             f"--joint-noise {args.joint_noise} is negative or not finite; give a number >= 0"
         )
     robot = load_robot(args.robot)
-    scale_values = _floats(args.error_scale, "--error-scale", (1, 2, 3))
+    scale_values = floats(args.error_scale, "--error-scale", (1, 2, 3))
     length = scale_values[0]
     angle = scale_values[1] if len(scale_values) > 1 else length
     gain = scale_values[2] if len(scale_values) > 2 else angle
-    noise_values = _floats(args.noise, "--noise", (1, 2))
+    noise_values = floats(args.noise, "--noise", (1, 2))
     if min(scale_values + noise_values + [args.joint_noise]) < 0:
         raise UsageError("error scales and noise levels must not be negative")
     noise = Noise(
@@ -379,32 +449,33 @@ def cmd_simulate(args) -> int:
         orientation=noise_values[1] if len(noise_values) > 1 else 0.0,
         joints=args.joint_noise,
     )
+    tools = None
+    if args.tools:
+        tools = [robot.structure.tool_index(t) for t in names_list(args.tools)]
+    elif robot.structure.n_tools > 1:
+        tools = list(range(robot.structure.n_tools))
+    context = _context(args)
     rng = np.random.default_rng(args.seed)
     real = perturb(robot, ErrorScale(length, angle, gain), rng)
     dataset, planes = simulate_data(
         real,
         robot,
-        args.method,
+        method.name,
         args.configs,
         rng,
         noise,
-        parse_planes(args.plane),
+        context.planes,
         group_size=args.group_size,
+        tools=tools,
+        anchor=context.anchor,
     )
     lines = [
-        f"jaxcal simulate: method {args.method}, {dataset.n_configs} configurations, "
-        f"seed {args.seed}",
+        f"jaxcal simulate: method {args.method}, {dataset.n_configs} rows, seed {args.seed}",
         f"error scale {length} m, {angle} rad, {gain}; noise sensor {noise.sensor}, "
         f"orientation {noise.orientation}, joints {noise.joints}",
     ]
-    for p, (normal, offset) in sorted(planes.items()):
-        abc = abc_from_plane(normal, offset)
-        text = (
-            f"plane {p}: a,b,c = {abc[0]!r},{abc[1]!r},{abc[2]!r}"
-            if abc
-            else f"plane {p}: nx,ny,nz,d = {normal[0]!r},{normal[1]!r},{normal[2]!r},{offset!r}"
-        )
-        lines.append(text)
+    for p, plane in sorted(planes.items()):
+        lines.append(f"plane {p}: {plane.describe()}")
     save_data(
         args.out,
         robot,
@@ -413,6 +484,7 @@ def cmd_simulate(args) -> int:
         dataset.targets,
         dataset.ids,
         comment="\n".join(lines),
+        tools=dataset.tools,
     )
     save_robot(real, args.truth)
     for line in lines:
@@ -424,7 +496,7 @@ def cmd_simulate(args) -> int:
 # ----------------------------------------------------------------------------- main
 
 
-def _common_plane_option(parser):
+def _plane_option(parser):
     parser.add_argument(
         "--plane",
         action="append",
@@ -434,15 +506,43 @@ def _common_plane_option(parser):
     )
 
 
-def make_parser() -> argparse.ArgumentParser:
-    from ._data import CLI_METHODS
+def _length_options(parser):
+    parser.add_argument(
+        "--distance",
+        action="append",
+        metavar="A,B,L",
+        help="point method: points A and B are L metres apart (repeatable)",
+    )
+    parser.add_argument(
+        "--anchor",
+        metavar="x,y,z[,offset]",
+        help="distance method: the anchor (and length offset) are known",
+    )
 
-    parser = _Parser(prog="jaxcal", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+
+def _free_options(parser):
+    parser.add_argument("--free", help="patterns of the parameters that may move (theta*,d7)")
+    parser.add_argument("--fix", help="patterns of the parameters held at their file values")
+
+
+def _data_options(parser):
+    parser.add_argument("--joint-unit", choices=("rad", "deg"), default="rad")
+    parser.add_argument(
+        "--no-joint-check",
+        action="store_true",
+        help="accept joint readings outside the robot's ranges / beyond 4 pi",
+    )
+
+
+def make_parser() -> Parser:
+    from ._methods import METHOD_NAMES
+
+    parser = Parser(prog="jaxcal", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", parser_class=Parser)
 
     p = sub.add_parser("identifiable", help="identifiable (base) parameters of a method")
     p.add_argument("robot")
-    p.add_argument("--method", required=True, choices=CLI_METHODS)
+    p.add_argument("--method", required=True, choices=METHOD_NAMES)
     p.add_argument(
         "--configs",
         type=int,
@@ -450,7 +550,7 @@ def make_parser() -> argparse.ArgumentParser:
         help="random configurations (default: max(60, 2 (n_params + 6)))",
     )
     p.add_argument("--seed", type=int, default=0)
-    _common_plane_option(p)
+    _plane_option(p)
     p.add_argument(
         "--planes",
         type=int,
@@ -458,19 +558,38 @@ def make_parser() -> argparse.ArgumentParser:
         help="number of generic planes when --plane is not given (default 1)",
     )
     p.add_argument("--prefer", help="comma-separated names to keep in preference")
+    _free_options(p)
+    _length_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_identifiable)
 
     p = sub.add_parser("calibrate", help="identify the robot from data")
     p.add_argument("robot")
     p.add_argument("data")
-    p.add_argument("--method", required=True, choices=CLI_METHODS)
-    _common_plane_option(p)
+    p.add_argument("--method", required=True, choices=METHOD_NAMES)
+    _plane_option(p)
     p.add_argument("--solver", choices=("lm", "gn"), default="lm")
     p.add_argument("--out", required=True, help="calibrated robot file to write")
     p.add_argument("--report", help="JSON report to write")
-    p.add_argument("--joint-unit", choices=("rad", "deg"), default="rad")
+    p.add_argument("--html", help="HTML report to write (one self-contained page)")
+    _data_options(p)
     p.add_argument("--prefer", help="comma-separated names to keep in preference")
+    _free_options(p)
+    _length_options(p)
+    p.add_argument(
+        "--prior",
+        metavar="length=S[,angle=S][,gain=S]",
+        help="prior std of the deviations from nominal (m, rad); adds to the file's [prior]",
+    )
+    p.add_argument("--noise", type=float, help="std of one measurement row (m; rad)")
+    p.add_argument(
+        "--plausible",
+        metavar="off|length=L,angle=A",
+        help="bounds on the parameter changes (default 5 prior sigmas, or 0.05 m / 0.1 rad)",
+    )
+    p.add_argument(
+        "--holdout", type=float, help="fraction of the configurations kept out and scored"
+    )
     p.add_argument(
         "--add",
         action="append",
@@ -490,13 +609,26 @@ def make_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="solve even if the data do not excite every identifiable parameter",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the identifiability analysis")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the identifiability analysis and hold-out"
+    )
     p.add_argument("--force", action="store_true", help="replace existing output files")
     p.set_defaults(run=cmd_calibrate)
 
+    p = sub.add_parser("validate", help="how well a robot explains data (nothing fitted)")
+    p.add_argument("robot")
+    p.add_argument("data")
+    p.add_argument("--method", required=True, choices=METHOD_NAMES)
+    _plane_option(p)
+    _length_options(p)
+    _data_options(p)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--sizes", action="store_true", help="with --json: per-configuration sizes")
+    p.set_defaults(run=cmd_validate)
+
     p = sub.add_parser("simulate", help="data from a perturbed ('real') robot")
     p.add_argument("robot")
-    p.add_argument("--method", required=True, choices=CLI_METHODS)
+    p.add_argument("--method", required=True, choices=METHOD_NAMES)
     p.add_argument("--configs", type=int, required=True)
     p.add_argument("--out", required=True, help="data file to write")
     p.add_argument("--truth", required=True, help="robot file of the real robot to write")
@@ -515,43 +647,37 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--group-size", type=int, default=5, help="configurations per common point (point method)"
     )
-    _common_plane_option(p)
+    p.add_argument("--tools", help="tools to measure with (names; default all)")
+    _plane_option(p)
+    p.add_argument("--anchor", metavar="x,y,z[,offset]", help="distance method: the anchor")
     p.add_argument("--force", action="store_true", help="replace existing output files")
     p.set_defaults(run=cmd_simulate)
 
-    p = sub.add_parser("demo", help="end-to-end simulated calibration of the PUMA 560")
-    p.add_argument("--out", default="out", help="folder for the plot (default out/)")
-    p.add_argument("--seed", type=int, default=7)
-    p.set_defaults(run=lambda a: __import__("jaxcal._demo", fromlist=["run"]).run(a))
+    from . import _demo, _paper, _report_cli, _sweep, _urdf_cli
 
-    p = sub.add_parser("sweep", help="Monte Carlo calibration study")
-    p.add_argument("study", help="study file (TOML, see README)")
-    p.add_argument("--out", required=True, help="folder for trials.csv, summary.json, plots")
-    p.add_argument("--trials", type=int, default=None, help="trials per cell (file's default)")
-    p.add_argument("--seed", type=int, default=None, help="seed (file's default)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--force", action="store_true")
-    p.set_defaults(run=lambda a: __import__("jaxcal._sweep", fromlist=["x"]).run_command(a))
-
-    p = sub.add_parser("paper-example", help="the paper's Section IV identifiability example")
-    p.add_argument("--robot", default=None, help="robot file (default configs/puma560.toml)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(run=lambda a: __import__("jaxcal._paper", fromlist=["run"]).run(a))
+    _demo.add_command(sub)
+    _sweep.add_command(sub)
+    _paper.add_command(sub)
+    _report_cli.add_report_command(sub)
+    _urdf_cli.add_commands(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ._runtime import configure_runtime
+
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = make_parser()
     try:
         args = parser.parse_args(argv)
         if not getattr(args, "command", None):
             raise UsageError(
-                "no command; use one of identifiable, calibrate, simulate, demo, "
-                "paper-example, sweep (jaxcal --help)"
+                "no command; use one of identifiable, calibrate, validate, simulate, demo, "
+                "paper-example, sweep, report, import-urdf, export-urdf, import-dh "
+                "(jaxcal --help)"
             )
-        import jaxcal  # noqa: F401  (turns on float64 before any computation)
-
+        configure_runtime()
+        args.command_line = command_line(argv)
         return int(args.run(args) or 0)
     except ValueError as err:  # includes UsageError: a user mistake, one line
         message = " ".join(str(err).split())

@@ -1,0 +1,93 @@
+"""Process-wide settings, made only when asked: `configure_runtime`.
+
+Importing jaxcal changes nothing in the user's process. The command line, the benchmarks and
+the tests call `configure_runtime()` first; a library user calls it (or at least turns on
+float64) before identifying anything. Entry points that identify parameters check float64 and
+say how to turn it on (`require_x64`).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+
+# Measured on CPU (benchmarks/): XLA's CPU fusion emitters duplicate the DGM's long
+# elementwise chains across fusions (vmapped sweeps ~25x slower, a 12-axis chain compiling in
+# minutes instead of ~1 s); more than one OpenBLAS thread makes XLA's LAPACK calls (the
+# solvers' QR) fight NumPy's threads over the cores (calibrate 2 s -> 40 ms on 2 cores).
+XLA_CPU_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS",)
+DEFAULT_CACHE_DIR = Path("~/.cache/jaxcal/xla")
+# Only compilations at least this long go to the persistent cache (small ones are cheaper to
+# redo than to read back).
+CACHE_MIN_COMPILE_SECONDS = 0.2
+
+
+def configure_runtime(
+    *,
+    x64: bool = True,
+    xla_flags: bool = True,
+    blas_threads: int | None = 1,
+    cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
+) -> dict:
+    """Set up this process for jaxcal's measured defaults; returns what was set.
+
+    Args:
+        x64: turn on JAX's float64 mode (identification needs it).
+        xla_flags: add ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` unless the
+            user set that flag. Effective only before JAX creates its CPU backend (the first
+            computation), so call this early.
+        blas_threads: ``OPENBLAS_NUM_THREADS`` unless already set (None: leave it). Effective
+            only for an OpenBLAS not loaded yet (SciPy imported before this keeps its threads:
+            solves then run 2-3x slower on this project's machines).
+        cache_dir: JAX's persistent compilation cache, so a command-line run reuses the
+            compiled kinematics of earlier runs (None: leave the cache alone; the environment
+            variable ``JAXCAL_CACHE_DIR`` overrides the folder, ``JAXCAL_CACHE_DIR=off``
+            disables it). A cache already configured by the user is kept.
+    """
+    done: dict = {}
+    if xla_flags:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_cpu_use_fusion_emitters" not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} {XLA_CPU_FLAGS}".strip()
+            done["XLA_FLAGS"] = os.environ["XLA_FLAGS"]
+    if blas_threads is not None:
+        for name in BLAS_THREAD_VARIABLES:
+            if name not in os.environ:
+                os.environ[name] = str(int(blas_threads))
+                done[name] = os.environ[name]
+    if x64:
+        jax.config.update("jax_enable_x64", True)
+        done["jax_enable_x64"] = True
+    if cache_dir is not None:
+        folder = os.environ.get("JAXCAL_CACHE_DIR", str(cache_dir))
+        if folder != "off" and not jax.config.jax_compilation_cache_dir:
+            path = Path(folder).expanduser()
+            try:
+                path.mkdir(parents=True, exist_ok=True)
+            except OSError:  # a read-only home: run without the cache
+                path = None
+            if path is not None:
+                jax.config.update("jax_compilation_cache_dir", str(path))
+                jax.config.update(
+                    "jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_SECONDS
+                )
+                done["compilation_cache"] = str(path)
+    return done
+
+
+def x64_enabled() -> bool:
+    return bool(jax.config.jax_enable_x64)
+
+
+def require_x64(what: str) -> None:
+    """Raise a ValueError naming the fix when float64 is off: identification in float32
+    silently loses the digits a calibration is about (1e-5 m on 1 m is 1e-5 relative, near
+    float32's resolution once squared in a Gauss-Newton step)."""
+    if not x64_enabled():
+        raise ValueError(
+            f"{what} needs float64: call jaxcal.configure_runtime() (or "
+            "jax.config.update('jax_enable_x64', True)) before using jaxcal"
+        )

@@ -1,0 +1,168 @@
+"""Held-out validation (INTERFACE.md section 10): how well a given robot explains data it was
+not fitted to.
+
+Residuals on the training data reward a collapsed robot (a plane fit or a point fit can shrink
+the whole arm and still pass through the touches), so every calibration is judged here on
+something else: configurations kept out of the fit (`split_holdout`), another position of a
+calibration artefact, another kind of measurement, a known length.
+
+`validate` fits nothing of the robot: position rows are compared with the measured points,
+known planes with their touches; the method's own unknowns (a plane not given, the points of
+the point method, a distance anchor) are the only things fitted, with the robot held fixed.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._measurements import PLANE, POINT, Term, _group_means, configuration_sizes, terminal_points
+from ._problem import Problem, solve_base
+from ._robot import Robot
+from ._runtime import require_x64
+from ._solvers import STATUS_NAMES, SolverOptions
+
+
+@jax.jit
+def _fit_unknowns(problem: Problem, x0):
+    kept = tuple(range(problem.n_unknowns))
+    return solve_base(problem.restrict(kept, x0), SolverOptions(max_iterations=100), "lm")
+
+
+@jax.jit
+def _sizes(problem: Problem, x):
+    unknowns, params = problem.split(x)
+    return [
+        configuration_sizes(problem.structure, params, u, term)
+        for term, u in zip(problem.terms, unknowns, strict=True)
+    ]
+
+
+def summary(sizes: np.ndarray) -> dict:
+    """mean, rms, median, p95, max of per-configuration residual sizes."""
+    sizes = np.asarray(sizes, dtype=np.float64)
+    if sizes.size == 0:
+        return {"mean": None, "rms": None, "median": None, "p95": None, "max": None}
+    return {
+        "mean": float(np.mean(sizes)),
+        "rms": float(np.sqrt(np.mean(sizes**2))),
+        "median": float(np.median(sizes)),
+        "p95": float(np.percentile(sizes, 95)),
+        "max": float(np.max(sizes)),
+    }
+
+
+def validate(robot: Robot, terms, unknowns=None, method: str | None = None) -> dict:
+    """Per-configuration residual sizes of ``robot`` on ``terms`` and their summary.
+
+    Args:
+        robot: the robot to judge (nothing of it is fitted).
+        terms: data terms (`position_term`, `plane_term`, ...).
+        unknowns: per term the values of its unknowns (planes, anchor), e.g. those a
+            calibration identified; default: fitted here with the robot held fixed.
+    Returns:
+        ``method``, ``n_configs``, ``mean``, ``rms``, ``median``, ``p95``, ``max`` (metres;
+        for pose the position part, with ``orientation_rms`` etc. in radians), ``sizes`` (per
+        configuration), ``by_tool`` with several tools, ``point_distances`` (distance between
+        the fitted points of each known pair), ``planes`` (the planes used), and
+        ``fit_status`` when unknowns were fitted.
+    """
+    require_x64("validate")
+    if isinstance(terms, Term):
+        terms = (terms,)
+    problem = Problem(robot.structure, tuple(terms))
+    x0 = problem.initial_vector(robot)
+    fit_status = None
+    if unknowns is not None:
+        given = [np.asarray(u, dtype=np.float64) for u in unknowns]
+        head = np.concatenate(given) if given else np.zeros(0)
+        x0 = jnp.asarray(np.concatenate([head, np.asarray(robot.params)]))
+    elif problem.n_unknowns:
+        solution = _fit_unknowns(problem, x0)
+        x0 = x0.at[: problem.n_unknowns].set(solution.x)
+        fit_status = STATUS_NAMES[int(solution.status)]
+    sizes = jax.device_get(_sizes(problem, x0))
+    position = np.concatenate([np.asarray(s) for s, _ in sizes])
+    doc = {"method": method, "n_configs": int(position.size), **summary(position)}
+    rotations = [np.asarray(r) for _, r in sizes if r is not None]
+    if rotations:
+        rot = summary(np.concatenate(rotations))
+        doc.update({f"orientation_{k}": v for k, v in rot.items()})
+    names = robot.structure.tool_names
+    tools = np.concatenate([np.asarray(t.tools) for t in problem.terms])
+    if len(names) > 1:
+        doc["by_tool"] = {
+            names[k]: {"n_configs": int(np.sum(tools == k)), **summary(position[tools == k])}
+            for k in range(len(names))
+            if np.any(tools == k)
+        }
+    doc["sizes"] = [float(v) for v in position]
+    unknown_parts, params = problem.split(jnp.asarray(x0))
+    doc["planes"] = [
+        plane.to_json(plane_id, known)
+        for term, u in zip(problem.terms, unknown_parts, strict=True)
+        if term.method == PLANE
+        for plane_id, plane, known in term.planes_at(u)
+    ]
+    doc["point_distances"] = point_distances(robot, problem.terms)
+    if fit_status is not None:
+        doc["fit_status"] = fit_status
+    return doc
+
+
+def point_distances(robot: Robot, terms) -> list[dict]:
+    """For point terms with known distances: the distance between the two fitted points
+    (group means of the terminal points) of each pair, against the known length."""
+    out = []
+    for term in terms:
+        if term.method != POINT or not term.pairs:
+            continue
+        means = _group_means(term, terminal_points(robot.structure, robot.params, term))
+        means = np.stack([np.asarray(m) for m in means], axis=1)
+        for (a, b), length in zip(term.pairs, np.asarray(term.lengths), strict=True):
+            gap = float(np.linalg.norm(means[a] - means[b]))
+            out.append(
+                {
+                    "a": term.label_ids[a],
+                    "b": term.label_ids[b],
+                    "distance": gap,
+                    "known": float(length),
+                    "error": gap - float(length),
+                }
+            )
+    return out
+
+
+def holdout_units(term: Term) -> np.ndarray:
+    """Per configuration the unit a hold-out keeps together: its point group for the point
+    method (a held-out point is scored on its own configurations), otherwise its joint
+    readings (rows measured at one configuration with several tools go together)."""
+    if term.method == POINT:
+        return np.asarray(term.labels)
+    _, units = np.unique(np.asarray(term.joints), axis=0, return_inverse=True)
+    return units.reshape(-1)
+
+
+def split_holdout(terms, fraction: float, rng: np.random.Generator):
+    """Split each term into (training, held-out) parts: a random ``fraction`` of its units
+    (configurations, or point groups) held out. Returns (train terms, held terms)."""
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"--holdout {fraction}: give a fraction between 0 and 1 (e.g. 0.2)")
+    train, held = [], []
+    for term in terms:
+        units = holdout_units(term)
+        unique = np.unique(units)
+        n_held = int(round(fraction * unique.size))
+        minimum_train = 2 if term.method == POINT else 1
+        if n_held < 1 or unique.size - n_held < minimum_train:
+            raise ValueError(
+                f"--holdout {fraction}: {unique.size} configurations"
+                f"{' (point groups)' if term.method == POINT else ''} cannot be split; give "
+                "more data or another fraction"
+            )
+        chosen = rng.choice(unique, size=n_held, replace=False)
+        mask = np.isin(units, chosen)
+        train.append(term.subset(np.flatnonzero(~mask)))
+        held.append(term.subset(np.flatnonzero(mask)))
+    return train, held
