@@ -178,6 +178,18 @@ def _read_prior(prior: dict, names: tuple[str, ...], to_rad, source: str) -> dic
     return out
 
 
+def _table_of(name: str, structure: RobotStructure) -> str:
+    """The robot-file table a parameter comes from: [base], [[joint]] j, [tool] or
+    [[tool]] NAME."""
+    if name.startswith("base.") or name in ("theta0", "r0"):
+        return "[base]"
+    head, _, tool = name.partition(".")
+    frame = int(head.lstrip("abcdefghijklmnopqrstuvwxyz"))
+    if frame <= structure.n_joints:
+        return f"[[joint]] {frame}"
+    return f"[[tool]] {tool}" if tool else "[tool]"
+
+
 def robot_from_dict(doc: dict[str, Any], source: str = "robot") -> Robot:
     """Build a `Robot` from a parsed robot file (INTERFACE.md sections 2 and 7).
 
@@ -292,8 +304,8 @@ def robot_from_dict(doc: dict[str, Any], source: str = "robot") -> Robot:
     ):
         if is_length and abs(value) > _PLAUSIBLE_LENGTH:
             raise ValueError(
-                f"{source}: the length {param_name} = {value:g} m is beyond "
-                f"{_PLAUSIBLE_LENGTH:g} m; lengths are metres"
+                f"{source}: {_table_of(param_name, structure)} gives the length {param_name} = "
+                f"{value:g} m, beyond {_PLAUSIBLE_LENGTH:g} m; lengths are metres"
             )
     prior = _read_prior(_table(doc, "prior", source), structure.parameter_names, to_rad, source)
     tables = {}

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
-jax.config.update("jax_enable_x64", True)
-
 import jaxcal  # noqa: E402
+
+# The measured runtime defaults, float64 included; no persistent compilation cache (tests must
+# not write into the user's cache, and each test run compiles afresh).
+jaxcal.configure_runtime(cache_dir=None)
 
 # Deterministic (CI reruns draw the same examples) and small: every example runs compiled
 # code whose compile is shared, so a few dozen examples cost little.

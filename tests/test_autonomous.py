@@ -13,7 +13,6 @@ import numpy_oracle
 import pytest
 
 import jaxcal
-from jaxcal._measurements import fit_plane, plane_geometry
 from jaxcal._sampling import (
     generic_plane,
     joints_meeting,
@@ -25,10 +24,21 @@ from jaxcal._simulate import ErrorScale, perturb, simulate_data
 
 N = 60
 
+# These simulated robots are 5-50 mm off nominal, and the autonomous methods' base parameters
+# regroup the tool length with coefficients up to ~9: changes beyond the default plausibility
+# bounds (0.05 m, 0.1 rad) that are right here. Studies of large errors turn the check off.
+OFF = jaxcal.Plausibility(enabled=False)
+
+
+def plane_geometry(term, unknowns):
+    """Unit normals (n_planes, 3) and offsets of a term's planes at given unknown values."""
+    planes = [plane for _, plane, _ in term.planes_at(unknowns)]
+    return np.array([p.normal for p in planes]), np.array([p.offset for p in planes])
+
 
 @pytest.fixture(scope="module")
 def puma():
-    return jaxcal.load_robot("configs/puma560.toml")
+    return jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +59,7 @@ def test_known_plane_from_large_errors(puma, plane, solver, error):
     real = perturb(puma, ErrorScale(error, error), rng)
     data, _ = simulate_data(real, puma, "plane-known", N, rng, planes={0: plane})
     term = jaxcal.plane_term(puma, data.joints, {0: plane}, unknown=False)
-    result = jaxcal.calibrate(puma, term, solver=solver)
+    result = jaxcal.calibrate(puma, term, solver=solver, plausible=OFF)
     assert result.status == "converged"
     assert result.rms_before > 0.01
     held = _held_out_plane_distances(result.robot, real, *plane, 100, rng)
@@ -62,7 +72,7 @@ def test_unknown_plane_round_trip_identifies_the_plane(puma, plane):
     data, _ = simulate_data(real, puma, "plane-unknown", N, rng, planes={0: plane})
     start = jaxcal.plane_start_from_points(puma, data.joints)
     term = jaxcal.plane_term(puma, data.joints, start, unknown=True)
-    result = jaxcal.calibrate(puma, term)
+    result = jaxcal.calibrate(puma, term, plausible=OFF)
     assert result.status == "converged"
     assert result.problem.parameter_names[:3] == ("plane0.a", "plane0.b", "plane0.c")
     unknowns, _ = result.problem.split(result.x)
@@ -83,7 +93,7 @@ def test_point_method_groups_meet(puma):
     real = perturb(puma, ErrorScale(0.01, 0.01), rng)
     data, _ = simulate_data(real, puma, "point", N, rng)
     term = jaxcal.point_term(puma, data.joints, data.ids)
-    result = jaxcal.calibrate(puma, term)
+    result = jaxcal.calibrate(puma, term, plausible=OFF)
     assert result.status == "converged"
     targets = reachable_points(puma, 10, rng)
     joints, ids = joints_meeting(real, targets, 4, rng)
@@ -108,12 +118,12 @@ def test_plane_through_the_world_origin(puma):
     for unknown in (False, True):
         start = {0: (normal, offset)}
         if unknown:
-            start = {0: fit_plane(terminal_points(puma, data.joints))}
+            start = {0: jaxcal.Plane.fit(terminal_points(puma, data.joints)).as_pair()}
             assert abs(start[0][1]) < 0.05
         term = jaxcal.plane_term(puma, data.joints, start, unknown=unknown)
         if unknown:
             assert term.charts == ("tilt",)
-        result = jaxcal.calibrate(puma, term)
+        result = jaxcal.calibrate(puma, term, plausible=OFF)
         assert result.status == "converged"
         unknowns, _ = result.problem.split(result.x)
         normals, offsets = plane_geometry(result.problem.terms[0], unknowns[0])
@@ -132,7 +142,7 @@ def test_eq12_initialisation_recovers_a_closed_form_plane():
     z = -(1 + a * xy[:, 0] + b * xy[:, 1]) / c
     points = np.column_stack([xy, z])
     np.testing.assert_allclose(jaxcal.fit_plane_eq12(points), (a, b, c), rtol=1e-12)
-    normal, offset = fit_plane(points)
+    normal, offset = jaxcal.Plane.fit(points).as_pair()
     norm = math.sqrt(a * a + b * b + c * c)
     np.testing.assert_allclose(normal * np.sign(normal[2]), np.array([a, b, c]) / norm, atol=1e-12)
     assert abs(abs(offset) - 1 / norm) < 1e-12
@@ -151,7 +161,7 @@ def test_three_known_planes_calibrate_the_base(puma):
     real = perturb(puma, ErrorScale(0.005, 0.005), rng)
     data, _ = simulate_data(real, puma, "plane-known", 3 * N, rng, planes=planes)
     term = jaxcal.plane_term(puma, data.joints, planes, unknown=False, plane_ids=data.ids)
-    result = jaxcal.calibrate(puma, term)
+    result = jaxcal.calibrate(puma, term, plausible=OFF)
     assert result.status == "converged"
     assert {"d1", "theta1", "r1"} <= set(result.identifiability.identifiable)
     for normal, offset in planes.values():

@@ -19,7 +19,7 @@ N = 60
 
 @pytest.fixture(scope="module")
 def puma():
-    return jaxcal.load_robot("configs/puma560.toml")
+    return jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
 
 
 def _position_data(nominal, real, n, rng, noise=0.0):

@@ -8,19 +8,19 @@ import pytest
 
 import jaxcal
 from jaxcal._sampling import random_joints
-from jaxcal.cli import _template_term
 
 METHODS = ("position", "pose", "point", "plane-known", "plane-unknown")
 
 
 @pytest.fixture(scope="module")
 def puma():
-    return jaxcal.load_robot("configs/puma560.toml")
+    return jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
 
 
 def _analysis(robot, method, seed=0, prefer=None, n_planes=1):
     rng = np.random.default_rng(seed)
-    term = _template_term(robot, method, {}, n_planes, rng)
+    context = jaxcal.Context(n_generic_planes=n_planes)
+    term = jaxcal.get_method(method).template_term(robot, context, rng)
     problem = jaxcal.Problem(robot.structure, (term,))
     return jaxcal.structural_identifiability(robot, problem, seed=seed, prefer=prefer)
 

@@ -98,9 +98,7 @@ def test_degree_and_radian_files_agree(configs_dir, name, tmp_path):
     assert rad.parameter_names == deg.parameter_names
     assert rad.structure.has_beta == deg.structure.has_beta
     np.testing.assert_allclose(rad.params, deg.params, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(
-        rad.joint_ranges, deg.joint_ranges, rtol=0, atol=1e-15
-    )
+    np.testing.assert_allclose(rad.joint_ranges, deg.joint_ranges, rtol=0, atol=1e-15)
     # The radian robot written and read back keeps radians.
     path = tmp_path / "rad.toml"
     jaxcal.save_robot(rad, path)

@@ -11,7 +11,7 @@ from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
 
 @pytest.fixture(scope="module")
 def puma():
-    return jaxcal.load_robot("configs/puma560.toml")
+    return jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +31,7 @@ def touches(puma):
         jnp.asarray(data.joints[bad]),
         jnp.asarray(np.tile(normal, (3, 1))),
         jnp.full(3, offset + 5e-3),
+        jnp.asarray(real.joint_bounds()[0]),
     )
     dirty = data.joints.copy()
     dirty[bad] = np.asarray(moved)

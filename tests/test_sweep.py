@@ -140,3 +140,17 @@ def test_two_host_devices_give_the_same_numbers(first_run, tmp_path):
     assert done.returncode == 0, done.stderr
     assert "on 2 device(s)" in done.stdout
     assert_same_rows(_rows(out), _rows(target))
+
+
+def test_a_robot_edited_between_runs_is_not_mixed(tmp_path):
+    """The resume digest covers the robot file: results of the old robot are refused."""
+    robot = tmp_path / "robot.toml"
+    robot.write_text((ROOT / "configs" / "puma560.toml").read_text())
+    study = tmp_path / "study.toml"
+    text = STUDY.format(robot=robot, chunk=2).replace('"plane-known", "position"', '"position"')
+    study.write_text(text.replace("trials = 4", "trials = 2"))
+    out = tmp_path / "out"
+    run_study(load_study(study), out, quiet=True)
+    robot.write_text(robot.read_text().replace("r = 0.30", "r = 0.31", 1))
+    with pytest.raises(ValueError, match="another study or robot file"):
+        run_study(load_study(study), out, quiet=True)
