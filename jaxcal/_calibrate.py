@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import math
 from functools import partial
 
@@ -28,9 +29,9 @@ from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_p
 from ._measurements import PLANE, Term, configuration_sizes
 from ._methods import plane_starts, synthetic_term
 from ._observation import observation_matrix
-from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors
+from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
-from ._robot import Robot
+from ._robot import Robot, parameter_kind, with_point_tools, with_tool_points_of
 from ._runtime import require_x64
 from ._solvers import CONVERGED, SOLVERS, STATUS_MESSAGES, STATUS_NAMES, SolverOptions
 
@@ -75,6 +76,17 @@ def structural_identifiability(
     constraint-satisfying configurations each.
     """
     require_x64("structural_identifiability")
+    # Point tools first in the preference order (after the user's names): a point in frame n
+    # moves with theta_n and r_n, so the analysis must drop those (they only turn or slide
+    # the points about z_n) rather than a coordinate of a point, which would leave theta_n to
+    # carry a tool offset by turning a point a few micrometres from the axis through whole
+    # radians (seen on the MUKCa Panda: theta7 moved 1.2 rad).
+    points = [
+        n
+        for n in robot.parameter_names
+        if parameter_kind(n) in ("x", "y", "z") and not n.startswith("base.")
+    ]
+    prefer = list(prefer or []) + [n for n in points if n not in (prefer or [])]
     rng = np.random.default_rng(seed)
     n_configs = n_configs or analysis_configs(robot)
     synthetic = Problem(
@@ -183,6 +195,7 @@ class CalibrationResult:
     implausible: tuple = ()
     plausibility: Plausibility | None = None
     row_scale: float = 1.0
+    tool_form: str = "file"
 
     @property
     def converged(self) -> bool:
@@ -225,7 +238,7 @@ class CalibrationResult:
         names = self.robot.structure.tool_names
         before_u, before_p = self.problem.split(jnp.asarray(self.x_initial))
         after_u, after_p = self.problem.split(jnp.asarray(self.x))
-        structure = self.robot.structure
+        structure = self.problem.structure
         for t, term in enumerate(self.problem.terms):
             size0, rot0 = configuration_sizes(structure, before_p, before_u[t], term)
             size1, rot1 = configuration_sizes(structure, after_p, after_u[t], term)
@@ -307,6 +320,7 @@ class CalibrationResult:
             "planes": self.planes(),
             "anchors": self.anchors(),
             "tools": [t for t in tools if t] if any(tools) else [],
+            "tool_form": self.tool_form,
             "prior": dict(self.prior),
             "plausibility": self.plausibility.to_json() if self.plausibility else None,
             "implausible": [dict(e) for e in self.implausible],
@@ -390,6 +404,29 @@ def _scaled(problem: Problem, weights, factor: float) -> Problem:
     )
 
 
+POINT_KINDS = ("position", "plane", "point", "distance")
+
+
+def _tool_prior(robot: Robot, spec: PriorSpec, regular: Robot) -> PriorSpec:
+    """A prior for the point-tool form: per-parameter entries of the frame tools' lengths
+    become the tool point's (the largest of them), angles of the tool are dropped (a point's
+    coordinates are lengths; the length class covers them otherwise)."""
+    frame_names = set(robot.parameter_names) - set(regular.parameter_names)
+    kept = {k: v for k, v in spec.per_parameter.items() if k not in frame_names}
+    t = robot.n_joints + 1
+    for tool in robot.structure.tools:
+        suffix = f".{tool.name}" if tool.name else ""
+        lengths = [
+            spec.per_parameter[f"{kind}{t}{suffix}"]
+            for kind in ("d", "r", "b")
+            if f"{kind}{t}{suffix}" in spec.per_parameter
+        ]
+        if lengths:
+            for axis in "xyz":
+                kept[f"{axis}{t}{suffix}"] = max(lengths)
+    return dataclasses.replace(spec, per_parameter=kept)
+
+
 def calibrate(
     robot: Robot,
     terms: Term | list[Term] | tuple[Term, ...],
@@ -405,6 +442,7 @@ def calibrate(
     prior: PriorSpec | dict | None = None,
     noise: float | None = None,
     plausible: Plausibility | None = None,
+    regular_tools: bool = True,
 ) -> CalibrationResult:
     """Identify the robot's base parameters (and unknown planes, anchors) from data terms.
 
@@ -429,10 +467,82 @@ def calibrate(
             without it, estimated from the residuals.
         plausible: bounds on the parameter changes (default `Plausibility()`; its
             ``enabled=False`` turns the check off).
+        regular_tools: when the calibration in the file's tool form does not converge (a
+            stall, the iteration limit, an implausible robot) and every term sees only the
+            terminal point (position, plane, point, distance data), identify each frame tool
+            as its point (x, y, z in frame n) too, the regular form, and keep the better
+            outcome (INTERFACE.md section 7: once the rank analysis drops the polar form's d,
+            no estimate can bring the point nearer the flange axis than |d|); the calibrated
+            robot is written back in the file's form, exactly, and the report's
+            ``tool_form`` says "point". Not applied when ``identifiability``, ``free``,
+            ``fix`` or ``prefer`` name the file's own tool parameters.
     Raises:
         ValueError: for an unknown solver or loss, bad patterns, too few measurements for the
             unknowns, or weak data.
     """
+    if isinstance(terms, Term):
+        terms = (terms,)
+    terms = tuple(terms)
+    regular = with_point_tools(robot)
+    tool_names = sorted(set(robot.parameter_names) - set(regular.parameter_names))
+    patterns = split_patterns(free) + split_patterns(fix) + list(prefer or ())
+    names_tool = any(fnmatch.fnmatchcase(n, p) for n in tool_names for p in patterns)
+    can_regularise = (
+        regular_tools
+        and regular is not robot
+        and all(t.method in POINT_KINDS for t in terms)
+        and identifiability is None
+        and not names_tool
+    )
+    first = _calibrate_robot(
+        robot, terms, solver, options, prefer, identifiability, seed, loss, allow_weak_data,
+        free, fix, prior, noise, plausible,
+    )  # fmt: skip
+    if first.status == "converged" or not can_regularise:
+        return first
+    # The file's tool form did not end well (a stall, the iteration limit, an implausible
+    # robot): identify the tools as points, the regular form, and keep the better outcome.
+    spec = PriorSpec.from_table(robot.info.prior)
+    if isinstance(prior, dict):
+        prior = PriorSpec.from_table(prior)
+    spec = _tool_prior(robot, spec.merged(prior), regular)
+    regular = Robot(regular.structure, regular.params, dataclasses.replace(robot.info, prior={}))
+    second = _calibrate_robot(
+        regular, terms, solver, options, prefer, None, seed, loss, allow_weak_data, free, fix,
+        spec, noise, plausible,
+    )  # fmt: skip
+    second = dataclasses.replace(
+        second,
+        robot=with_tool_points_of(robot, second.robot),
+        nominal=robot,
+        tool_form="point",
+        message=f"{second.message} (tools identified as points, x y z in frame n: the "
+        f"file's form ended {first.status})",
+    )
+
+    def rank(result):
+        return (result.status != "converged", result.status != IMPLAUSIBLE, result.rms_after)
+
+    return min((first, second), key=rank)
+
+
+def _calibrate_robot(
+    robot: Robot,
+    terms: Term | list[Term] | tuple[Term, ...],
+    solver: str = "lm",
+    options: SolverOptions | None = None,
+    prefer=None,
+    identifiability: Identifiability | None = None,
+    seed: int = 0,
+    loss: str = "linear",
+    allow_weak_data: bool = False,
+    free=None,
+    fix=None,
+    prior: PriorSpec | dict | None = None,
+    noise: float | None = None,
+    plausible: Plausibility | None = None,
+) -> CalibrationResult:
+    """`calibrate` on the robot as given (its own tool forms)."""
     require_x64("calibrate")
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; use 'lm' or 'gn'")

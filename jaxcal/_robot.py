@@ -439,3 +439,89 @@ def axes_parallel(alpha: float, beta: float = 0.0, tol: float = 1e-9) -> bool:
     when alpha and beta are multiples of pi.
     """
     return abs(math.sin(alpha)) < tol and abs(math.sin(beta)) < tol
+
+
+def _tool_point(kind: str, values: dict[str, float]) -> np.ndarray:
+    """A tool's terminal point in frame n from its parameters (INTERFACE.md section 1):
+    Rz(gamma) Tz(b) Rx(alpha) Tx(d) Rz(theta) Tz(r) puts the origin at
+    Rz(gamma) ([0, 0, b] + [d, -sin(alpha) r, cos(alpha) r])."""
+    if kind == TOOL_POINT:
+        return np.array([values["x"], values["y"], values["z"]])
+    alpha, d, r = values["alpha"], values["d"], values["r"]
+    gamma, b = values.get("gamma", 0.0), values.get("b", 0.0)
+    local = np.array([d, -math.sin(alpha) * r, math.cos(alpha) * r + b])
+    c, s = math.cos(gamma), math.sin(gamma)
+    return np.array([c * local[0] - s * local[1], s * local[0] + c * local[1], local[2]])
+
+
+def _tool_values(robot: Robot, k: int) -> dict[str, float]:
+    structure = robot.structure
+    values = np.asarray(robot.params)
+    return {
+        kind: float(values[factor_index])
+        for kind, factor_index in zip(
+            structure.tools[k].parameter_kinds(), _tool_indices(structure, k), strict=True
+        )
+    }
+
+
+def _tool_indices(structure: RobotStructure, k: int) -> list[int]:
+    """Parameter indices of tool k, in its kind's parameter order."""
+    t = structure.n_joints + 1
+    tool = structure.tools[k]
+    suffix = f".{tool.name}" if tool.name else ""
+    return [structure.index[f"{kind}{t}{suffix}"] for kind in tool.parameter_kinds()]
+
+
+def with_point_tools(robot: Robot) -> Robot:
+    """The same robot with every tool given as its terminal point (x, y, z in frame n).
+
+    For data that see only the terminal point (position, plane, point, distance), this is
+    the regular form of a tool: the polar (alpha, d, r) form is singular near the flange
+    axis, and once the rank analysis drops d it cannot bring the point closer to axis n than
+    |d| (INTERFACE.md section 7). The frames 0..n and their parameters are unchanged."""
+    structure = robot.structure
+    if all(t.kind == TOOL_POINT for t in structure.tools):
+        return robot
+    tools = tuple(ToolSpec(t.name, TOOL_POINT) for t in structure.tools)
+    regular = dataclasses.replace(structure, tools=tools)
+    n_chain = structure.n_params - sum(len(t.parameter_kinds()) for t in structure.tools)
+    values = list(np.asarray(robot.params)[:n_chain])
+    for k, tool in enumerate(structure.tools):
+        values += list(_tool_point(tool.kind, _tool_values(robot, k)))
+    return Robot(regular, jnp.asarray(np.array(values), dtype=jnp.float64), robot.info)
+
+
+def with_tool_points_of(template: Robot, points: Robot) -> Robot:
+    """``template``'s structure (its tool forms) with the chain of ``points`` (a robot from
+    `with_point_tools`) and each tool moved to put its origin at ``points``' tool point: the
+    polar form's alpha, d, r are solved exactly (theta, gamma and b, which do not move the
+    terminal point, keep their values; alpha takes the branch nearest its value)."""
+    structure = template.structure
+    n_chain = structure.n_params - sum(len(t.parameter_kinds()) for t in structure.tools)
+    values = np.asarray(template.params).copy()
+    values[:n_chain] = np.asarray(points.params)[:n_chain]
+    for k, tool in enumerate(structure.tools):
+        target = _tool_point(TOOL_POINT, _tool_values(points, k))
+        index = _tool_indices(structure, k)
+        if tool.kind == TOOL_POINT:
+            values[index] = target
+            continue
+        own = _tool_values(template, k)
+        gamma, b = own.get("gamma", 0.0), own.get("b", 0.0)
+        c, s = math.cos(gamma), math.sin(gamma)
+        local = np.array([c * target[0] + s * target[1], -s * target[0] + c * target[1]])
+        qx, qy, qz = local[0], local[1], target[2] - b
+        r = math.hypot(qy, qz)
+        alpha = math.atan2(-qy, qz)
+        # (alpha + pi, -r) is the same point: keep the branch nearest the template's alpha.
+        if abs(math.remainder(alpha + math.pi - own["alpha"], 2 * math.pi)) < abs(
+            math.remainder(alpha - own["alpha"], 2 * math.pi)
+        ):
+            alpha, r = alpha + math.pi, -r
+        alpha = own["alpha"] + math.remainder(alpha - own["alpha"], 2 * math.pi)
+        solved = {"alpha": alpha, "d": qx, "r": r}
+        for kind, i in zip(tool.parameter_kinds(), index, strict=True):
+            if kind in solved:
+                values[i] = solved[kind]
+    return Robot(structure, jnp.asarray(values, dtype=jnp.float64), template.info)
