@@ -1,0 +1,467 @@
+"""What real-robot calibration needs beyond the paper (INTERFACE.md sections 7-10), each on
+simulated data against an independent truth: several tools and point tools, a general base
+frame, free / fixed parameters, priors (the MAP estimate of a linear case against its closed
+form, posterior standard deviations against a Monte Carlo spread), plausibility, length
+standards, held-out validation, and one-line errors for every new option."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+
+import numpy as np
+import numpy_oracle as oracle
+import pytest
+
+import jaxcal
+from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
+from jaxcal.cli import main
+
+# --- an independent FK of the new forms ------------------------------------------------------
+
+
+def _base_frame(v):
+    """World -> frame 0: Trans(xyz) Rz(yaw) Ry(pitch) Rx(roll), or KK's Rz(theta0) Tz(r0)."""
+    if "base.x" in v:
+        t = np.eye(4)
+        t[:3, 3] = [v["base.x"], v["base.y"], v["base.z"]]
+        return (
+            t
+            @ oracle.rot("z", v["base.yaw"])
+            @ oracle.rot("y", v["base.pitch"])
+            @ oracle.rot("x", v["base.roll"])
+        )
+    return oracle.rot("z", v["theta0"]) @ oracle.trans("z", v["r0"])
+
+
+def oracle_points(robot: jaxcal.Robot, q, tool: str) -> np.ndarray:
+    """Terminal points of a robot whose tools are points, from the contract's products."""
+    v = robot.as_dict()
+    t_index = robot.n_joints + 1
+    suffix = f".{tool}" if tool else ""
+    out = []
+    for row in np.atleast_2d(q):
+        t = _base_frame(v)
+        for j, jtype in enumerate(robot.structure.joint_types, start=1):
+            theta, r = v[f"theta{j}"], v[f"r{j}"]
+            if jtype == "revolute":
+                theta += row[j - 1]
+            else:
+                r += row[j - 1]
+            t = (
+                t
+                @ oracle.rot("y", v.get(f"beta{j}", 0.0))
+                @ oracle.rot("x", v[f"alpha{j}"])
+                @ oracle.trans("x", v[f"d{j}"])
+                @ oracle.rot("z", theta)
+                @ oracle.trans("z", r)
+            )
+        local = [v[f"{a}{t_index}{suffix}"] for a in "xyz"] + [1.0]
+        out.append((t @ np.array(local))[:3])
+    return np.array(out)
+
+
+ARM = {
+    "name": "three-tool arm",
+    "angle_unit": "deg",
+    "base": {"xyz": [0.4, -0.2, 0.05], "rpy": [1.0, -2.0, 30.0]},
+    "joint": [
+        {"alpha": 0.0, "d": 0.0, "r": 0.3, "qmin": -170, "qmax": 170},
+        {"alpha": -90.0, "d": 0.05, "theta": -90.0, "qmin": -100, "qmax": 100},
+        {"alpha": 0.0, "d": 0.3, "qmin": -150, "qmax": 150},
+        {"alpha": -90.0, "d": 0.05, "r": 0.3, "qmin": -170, "qmax": 170},
+        {"alpha": 90.0, "qmin": -120, "qmax": 120},
+        {"alpha": -90.0, "qmin": -170, "qmax": 170},
+    ],
+    "tool": [
+        {"name": "p1", "point": [0.012, 0.011, 0.084]},
+        {"name": "p2", "point": [0.013, -0.0004, 0.098]},
+        {"name": "probe", "point": [-0.01, -0.011, 0.08]},
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return jaxcal.robot_from_dict(ARM)
+
+
+def test_point_tools_and_general_base_match_the_contracts_product(arm, perturb):
+    assert arm.parameter_names[:6] == (
+        "base.x", "base.y", "base.z", "base.roll", "base.pitch", "base.yaw",
+    )  # fmt: skip
+    assert arm.parameter_names[-9:] == tuple(
+        f"{a}7.{t}" for t in ("p1", "p2", "probe") for a in "xyz"
+    )
+    moved = perturb(arm, seed=4)
+    q = np.random.default_rng(3).uniform(-1.5, 1.5, (12, 6))
+    for tool in ("p1", "p2", "probe"):
+        np.testing.assert_allclose(
+            np.asarray(jaxcal.terminal_point(moved, q, tool=tool)),
+            oracle_points(moved, q, tool),
+            atol=1e-12,
+        )
+
+
+def test_several_tools_round_trip_through_a_file(arm, tmp_path, perturb):
+    moved = perturb(arm, seed=5)
+    path = tmp_path / "arm.toml"
+    jaxcal.save_robot(moved, path)
+    again = jaxcal.load_robot(path)
+    assert again.structure == moved.structure
+    np.testing.assert_allclose(np.asarray(again.params), np.asarray(moved.params), atol=1e-14)
+    text = path.read_text()
+    assert text.count("[[tool]]") == 3 and 'name = "probe"' in text and "xyz = [" in text
+
+
+def test_three_tools_sharing_an_arm_are_calibrated_back_to_the_truth(arm):
+    """Noise-free rows of three tools at the same configurations: one calibration from all
+    of them reproduces the real robot's points for every tool on held-out configurations."""
+    rng = np.random.default_rng(11)
+    real = perturb(arm, ErrorScale(2e-3, 2e-3), rng)
+    data, _ = simulate_data(real, arm, "position", 40, rng, tools=[0, 1, 2])
+    assert data.n_configs == 120 and set(data.tools) == {0, 1, 2}
+    term = jaxcal.position_term(arm, data.joints, data.targets, tools=data.tools)
+    result = jaxcal.calibrate(arm, term)
+    assert result.status == "converged"
+    assert result.rms_after < 1e-10
+    q = np.random.default_rng(12).uniform(-1.2, 1.2, (30, 6))
+    for tool in ("p1", "p2", "probe"):
+        error = jaxcal.terminal_point(result.robot, q, tool=tool) - jaxcal.terminal_point(
+            real, q, tool=tool
+        )
+        assert np.max(np.abs(np.asarray(error))) < 1e-9
+
+
+# --- free / fixed parameters -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def puma():
+    return jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
+
+
+def _position(robot, seed, n=60, noise=1e-5, scale=1e-3):
+    rng = np.random.default_rng(seed)
+    real = perturb(robot, ErrorScale(scale, scale), rng)
+    data, _ = simulate_data(real, robot, "position", n, rng, Noise(sensor=noise))
+    return real, jaxcal.position_term(robot, data.joints, data.targets)
+
+
+def test_free_and_fix_patterns(puma):
+    _, term = _position(puma, 1)
+    offsets = jaxcal.calibrate(puma, term, free="theta*")
+    moved = {
+        n for n, a, b in zip(puma.parameter_names, puma.params, offsets.robot.params, strict=True)
+        if a != b
+    }  # fmt: skip
+    assert moved and all(n.startswith("theta") for n in moved)
+    assert set(offsets.identifiability.identifiable) <= {n for n in puma.parameter_names}
+    assert all(n.startswith("theta") for n in offsets.identifiability.identifiable)
+    fixed = jaxcal.calibrate(puma, term, fix="d*,alpha2")
+    for name in puma.parameter_names:
+        if name.startswith("d") or name == "alpha2":
+            assert fixed.robot.param(name) == puma.param(name)
+            assert name in fixed.identifiability.fixed
+    with pytest.raises(ValueError, match="--free pattern 'zeta\\*' matches no parameter"):
+        jaxcal.calibrate(puma, term, free="zeta*")
+
+
+# --- priors: a linear case in closed form, and honest posterior standard deviations -----------
+
+# A Cartesian robot whose angles are held fixed: its terminal point is linear in the free
+# lengths (every d and r), so the maximum a posteriori estimate has a closed form.
+CARTESIAN = {
+    "name": "cartesian",
+    "joint": [
+        {"type": "prismatic", "alpha": 0.0, "d": 0.1, "r": 0.2, "qmin": 0.0, "qmax": 0.5},
+        {"type": "prismatic", "alpha": -1.5707963267948966, "d": 0.05, "r": 0.1, "qmin": 0.0,
+         "qmax": 0.5},
+        {"type": "prismatic", "alpha": 1.5707963267948966, "d": 0.02, "theta": 1.5707963267948966,
+         "r": 0.1, "qmin": 0.0, "qmax": 0.5},
+    ],
+    "tool": {"d": 0.03, "r": 0.05},
+}  # fmt: skip
+LENGTHS = "d*,r*"
+
+
+@pytest.fixture(scope="module")
+def cartesian():
+    return jaxcal.robot_from_dict(CARTESIAN)
+
+
+def _linear_data(robot, seed, n=25, noise=2e-4):
+    rng = np.random.default_rng(seed)
+    truth = robot.with_params(np.asarray(robot.params) + 1e-3 * robot.structure.length_mask)
+    q = rng.uniform(0.0, 0.5, (n, 3))
+    clean = np.asarray(jaxcal.terminal_point(truth, q))
+    return q, clean, rng
+
+
+def _design_matrix(robot, q, names):
+    """d P / d length by central differences on the NumPy oracle (exact: P is linear)."""
+    values = robot.as_dict()
+    columns = []
+    for name in names:
+        plus, minus = dict(values), dict(values)
+        plus[name] += 1e-3
+        minus[name] -= 1e-3
+        p = oracle.dgm(plus, robot.structure.joint_types, q)[..., :3, 3]
+        m = oracle.dgm(minus, robot.structure.joint_types, q)[..., :3, 3]
+        columns.append(((p - m) / 2e-3).reshape(-1))
+    base = oracle.dgm(values, robot.structure.joint_types, q)[..., :3, 3].reshape(-1)
+    return np.stack(columns, axis=1), base
+
+
+def test_map_estimate_of_a_linear_case_equals_its_closed_form(cartesian):
+    q, clean, rng = _linear_data(cartesian, 2)
+    noise, sigma = 2e-4, 1e-3
+    measured = clean + noise * rng.normal(size=clean.shape)
+    term = jaxcal.position_term(cartesian, q, measured)
+    result = jaxcal.calibrate(
+        cartesian, term, free=LENGTHS, prior=jaxcal.PriorSpec(length=sigma), noise=noise
+    )
+    assert result.status == "converged"
+    names = list(result.identifiability.identifiable)
+    a, base = _design_matrix(cartesian, q, names)
+    x0 = np.array([cartesian.param(n) for n in names])
+    # min |A (x - x0) + base - y|^2 / noise^2 + |x - x0|^2 / sigma^2, in closed form.
+    lhs = a.T @ a / noise**2 + np.eye(len(names)) / sigma**2
+    rhs = a.T @ (measured.reshape(-1) - base) / noise**2
+    expected = x0 + np.linalg.solve(lhs, rhs)
+    estimate = np.array([result.robot.param(n) for n in names])
+    np.testing.assert_allclose(estimate, expected, rtol=0, atol=1e-10)
+    posterior = np.sqrt(np.diagonal(np.linalg.inv(lhs)))
+    np.testing.assert_allclose([result.std[n] for n in names], posterior, rtol=1e-8)
+    report = result.report("position")
+    for n, s in zip(names, posterior, strict=True):
+        entry = report["identified"][n]
+        assert entry["prior_std"] == sigma
+        assert entry["data_share"] == pytest.approx(1 - (s / sigma) ** 2, rel=1e-8)
+
+
+def test_posterior_std_matches_the_monte_carlo_spread(cartesian):
+    """The spread of MAP estimates over noise draws, the truth drawn from the prior too, is
+    the reported posterior standard deviation. The truth deviates in the identifiable
+    (base) lengths only, so the prior on each base parameter is the one the truth follows."""
+    sigma, noise, draws = 1e-3, 5e-4, 150
+    rng = np.random.default_rng(7)
+    q = rng.uniform(0.0, 0.5, (6, 3))  # few rows: the prior matters
+    measured = np.asarray(jaxcal.terminal_point(cartesian, q))
+    probe = jaxcal.calibrate(
+        cartesian, jaxcal.position_term(cartesian, q, measured), free=LENGTHS, noise=noise,
+        prior=jaxcal.PriorSpec(length=sigma),
+    )  # fmt: skip
+    names = list(probe.identifiability.identifiable)
+    index = [cartesian.parameter_names.index(n) for n in names]
+    errors, stds = [], None
+    for _ in range(draws):
+        values = np.asarray(cartesian.params).copy()
+        values[index] += sigma * rng.normal(size=len(index))
+        truth = cartesian.with_params(values)
+        measured = np.asarray(jaxcal.terminal_point(truth, q)) + noise * rng.normal(size=(6, 3))
+        result = jaxcal.calibrate(
+            cartesian,
+            jaxcal.position_term(cartesian, q, measured),
+            free=LENGTHS,
+            prior=jaxcal.PriorSpec(length=sigma),
+            noise=noise,
+            identifiability=probe.identifiability,
+            plausible=jaxcal.Plausibility(enabled=False),
+        )
+        errors.append([result.robot.param(n) - truth.param(n) for n in names])
+        stds = np.array([result.std[n] for n in names])
+    spread = np.std(np.array(errors), axis=0)
+    # With 150 draws the sample std is within ~12% of the truth (2 sigma of its own spread).
+    ratio = spread / stds
+    assert np.all((ratio > 0.75) & (ratio < 1.3)), ratio
+    # The prior mattered: the posterior is well inside it.
+    assert np.all(stds < 0.9 * sigma)
+
+
+# --- plausibility ----------------------------------------------------------------------------
+
+
+def test_a_robot_moved_beyond_the_bounds_is_implausible(puma):
+    """Errors of 6 cm / 0.12 rad identified exactly are, by the default bounds, not a robot
+    anyone built; --plausible off (studies) accepts them."""
+    real, term = _position(puma, 3, noise=0.0, scale=0.06)
+    result = jaxcal.calibrate(puma, term)
+    assert result.status == "implausible" and result.solver_status == "converged"
+    assert result.implausible and all(abs(e["change"]) > e["bound"] for e in result.implausible)
+    off = jaxcal.calibrate(puma, term, plausible=jaxcal.Plausibility(enabled=False))
+    assert off.status == "converged"
+    wide = jaxcal.calibrate(puma, term, plausible=jaxcal.Plausibility.parse("length=1,angle=1"))
+    assert wide.status == "converged"
+
+
+# --- length standards -------------------------------------------------------------------------
+
+
+def test_known_distances_restore_the_scale_point_data_lose(puma):
+    """A real robot 2% larger in every length: point data alone cannot see the scale (the
+    distance between two fitted points comes out at the nominal scale); one known distance
+    makes it identifiable and the calibrated robot measures it right."""
+    rng = np.random.default_rng(8)
+    values = np.asarray(puma.params) * np.where(puma.structure.length_mask, 1.02, 1.0)
+    real = puma.with_params(values)
+    data, _ = simulate_data(real, puma, "point", 60, rng, group_size=6)
+    truth_points = np.array(
+        [np.asarray(jaxcal.terminal_point(real, data.joints[data.ids == k])).mean(axis=0)
+         for k in (0, 1)]
+    )  # fmt: skip
+    length = float(np.linalg.norm(truth_points[0] - truth_points[1]))
+    plain = jaxcal.point_term(puma, data.joints, data.ids)
+    standard = jaxcal.point_term(puma, data.joints, data.ids, distances={(0, 1): length})
+    off = jaxcal.Plausibility(enabled=False)
+    without = jaxcal.calibrate(puma, plain, plausible=off)
+    with_length = jaxcal.calibrate(puma, standard, plausible=off)
+    assert "d7" in without.identifiability.non_identifiable
+    assert "d7" in with_length.identifiability.identifiable
+    measured_without = jaxcal.validate(without.robot, standard)["point_distances"][0]["distance"]
+    measured_with = jaxcal.validate(with_length.robot, standard)["point_distances"][0]["distance"]
+    assert abs(measured_without - length) > 0.01 * length  # the scale was lost
+    assert abs(measured_with - length) < 1e-8
+
+
+# --- validation -------------------------------------------------------------------------------
+
+
+def test_validate_figures_equal_a_numpy_computation(puma, tmp_path):
+    rng = np.random.default_rng(9)
+    real = perturb(puma, ErrorScale(1e-3, 1e-3), rng)
+    data, _ = simulate_data(real, puma, "position", 50, rng, Noise(sensor=1e-4))
+    term = jaxcal.position_term(puma, data.joints, data.targets)
+    doc = jaxcal.validate(puma, term)
+    values = puma.as_dict()
+    predicted = oracle.dgm(values, puma.structure.joint_types, data.joints)[:, :3, 3]
+    sizes = np.linalg.norm(predicted - data.targets, axis=1)
+    assert doc["n_configs"] == 50
+    assert doc["mean"] == pytest.approx(np.mean(sizes), rel=1e-12)
+    assert doc["rms"] == pytest.approx(np.sqrt(np.mean(sizes**2)), rel=1e-12)
+    assert doc["median"] == pytest.approx(np.median(sizes), rel=1e-12)
+    assert doc["p95"] == pytest.approx(np.percentile(sizes, 95), rel=1e-12)
+    assert doc["max"] == pytest.approx(np.max(sizes), rel=1e-12)
+    # The command line prints the same object.
+    path = tmp_path / "pos.csv"
+    jaxcal.save_data(path, puma, "position", data.joints, data.targets)
+    code, out, _ = _cli("validate", jaxcal.bundled_robot_path("puma560"), path, "--method",
+                        "position", "--json")  # fmt: skip
+    assert code == 0
+    printed = json.loads(out)
+    for key in ("method", "n_configs", "mean", "rms", "median", "p95", "max"):
+        assert printed[key] == (doc[key] if key != "method" else "position")
+
+
+def test_validate_fits_only_the_unknown_plane(puma):
+    """On touches of one plane, validate fits the plane and nothing of the robot: the real
+    robot explains its own touches exactly, the nominal one does not."""
+    rng = np.random.default_rng(10)
+    real = perturb(puma, ErrorScale(2e-3, 2e-3), rng)
+    plane = jaxcal.Plane.from_abc(0.3, 0.2, -1.5)
+    data, _ = simulate_data(real, puma, "plane-unknown", 40, rng, planes={0: plane})
+    start = {0: jaxcal.Plane.from_abc(0.31, 0.19, -1.52)}
+    term = jaxcal.plane_term(puma, data.joints, start, unknown=True)
+    assert jaxcal.validate(real, term)["max"] < 1e-9
+    assert jaxcal.validate(puma, term)["rms"] > 1e-4
+
+
+def test_holdout_keeps_configurations_out_and_scores_them(puma, tmp_path):
+    rng = np.random.default_rng(13)
+    real = perturb(puma, ErrorScale(1e-3, 1e-3), rng)
+    data, _ = simulate_data(real, puma, "position", 80, rng, Noise(sensor=1e-5))
+    path = tmp_path / "pos.csv"
+    jaxcal.save_data(path, puma, "position", data.joints, data.targets)
+    report = tmp_path / "report.json"
+    code, _, err = _cli(
+        "calibrate", jaxcal.bundled_robot_path("puma560"), path, "--method", "position",
+        "--out", tmp_path / "cal.toml", "--report", report, "--holdout", "0.25",
+    )  # fmt: skip
+    assert code == 0, err
+    doc = json.loads(report.read_text())
+    assert doc["n_configs"] == 60 and doc["holdout"]["n_configs"] == 20
+    assert doc["holdout"]["mean"] < 1e-4 < doc["holdout"]["nominal_mean"]
+
+
+# --- the command line's new options -----------------------------------------------------------
+
+
+def _cli(*args):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in args])
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def position_file(tmp_path_factory, puma):
+    tmp = tmp_path_factory.mktemp("options")
+    rng = np.random.default_rng(14)
+    real = perturb(puma, ErrorScale(1e-3, 1e-3), rng)
+    data, _ = simulate_data(real, puma, "position", 40, rng, Noise(sensor=1e-5))
+    path = tmp / "pos.csv"
+    jaxcal.save_data(path, puma, "position", data.joints, data.targets)
+    return tmp, path
+
+
+@pytest.mark.parametrize(
+    ("option", "fragment"),
+    [
+        (["--prior", "length"], "not KEY=SIGMA"),
+        (["--prior", "length=-1"], "positive"),
+        (["--prior", "lenght=0.001"], "prior names unknown parameter 'lenght'"),
+        (["--noise", "-1"], "--noise"),
+        (["--plausible", "often"], "--plausible"),
+        (["--free", "zeta*"], "matches no parameter"),
+        (["--fix", "q*"], "matches no parameter"),
+        (["--holdout", "1.5"], "--holdout"),
+        (["--distance", "1,1,0.05"], "two different points"),
+        (["--anchor", "1,2"], "--anchor"),
+    ],
+)
+def test_bad_new_options_are_one_line_errors(position_file, option, fragment):
+    tmp, path = position_file
+    code, _, err = _cli(
+        "calibrate", jaxcal.bundled_robot_path("puma560"), path, "--method", "position",
+        "--out", tmp / "cal.toml", "--force", *option,
+    )  # fmt: skip
+    assert code == 2, err
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxcal: error: ") and "Traceback" not in err
+    assert fragment in lines[0], lines[0]
+
+
+def test_unknown_tool_in_a_data_file_is_a_one_line_error(tmp_path, arm):
+    robot_path = tmp_path / "arm.toml"
+    jaxcal.save_robot(arm, robot_path)
+    data = tmp_path / "data.csv"
+    data.write_text("q1,q2,q3,q4,q5,q6,x,y,z,tool\n0,0,0,0,0,0,0.5,0,0.5,smr9\n")
+    code, _, err = _cli("calibrate", robot_path, data, "--method", "position", "--out",
+                        tmp_path / "cal.toml")  # fmt: skip
+    assert code == 2 and "no tool 'smr9'" in err and len(err.splitlines()) == 1
+
+
+def test_prior_table_in_the_robot_file(tmp_path, puma):
+    """A [prior] table (angles in the file's unit) is the prior calibrate uses; --prior
+    entries take precedence."""
+    text = jaxcal.robot_to_toml(puma) + "\n[prior]\nlength = 0.002\nangle = 0.1\ntheta2 = 0.05\n"
+    path = tmp_path / "prior.toml"
+    path.write_text(text)
+    robot = jaxcal.load_robot(path)
+    assert robot.info.prior["length"] == 0.002
+    assert robot.info.prior["angle"] == pytest.approx(math.radians(0.1))
+    assert robot.info.prior["theta2"] == pytest.approx(math.radians(0.05))
+    _, term = _position(puma, 15)
+    result = jaxcal.calibrate(robot, term, noise=1e-5)
+    assert result.prior["theta2"] == pytest.approx(math.radians(0.05))
+    assert result.prior["d3"] == 0.002
+    assert (
+        jaxcal.load_robot(path).info.prior
+        == jaxcal.robot_from_dict(
+            __import__("tomllib").loads(jaxcal.robot_to_toml(robot))
+        ).info.prior
+    )
+    override = jaxcal.calibrate(robot, term, noise=1e-5, prior=jaxcal.PriorSpec(length=0.01))
+    assert override.prior["d3"] == 0.01
