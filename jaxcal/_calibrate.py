@@ -115,21 +115,20 @@ def _unit_column_sines(w: jax.Array):
     return sines, jnp.linalg.svd(r, compute_uv=False)
 
 
-@partial(jax.jit, static_argnames=("kept", "solver", "check"))
-def _check_and_solve(problem: Problem, x0: jax.Array, options, kept, solver, check: bool):
-    """One compiled call: the data's excitation at the start (when ``check``), then the solve.
-
-    The excitation is the rank structure of the data's own W (data rows only) over the
-    identifiable columns, at the nominal robot (see `_check_excitation`).
-    """
-    excitation = None
-    if check:
-        w = jax.jacfwd(problem.data_residuals)(x0)[:, jnp.asarray(kept)]
-        excitation = _unit_column_sines(w)
-    return excitation, solve_base(problem.restrict(kept, x0), options, solver)
+@partial(jax.jit, static_argnames=("kept",))
+def _excitation(problem: Problem, x0: jax.Array, kept):
+    """The data's excitation at the start: the rank structure of the data's own W (data rows
+    only) over the identifiable columns, at the nominal robot (see `_check_excitation`)."""
+    w = jax.jacfwd(problem.data_residuals)(x0)[:, jnp.asarray(kept)]
+    return _unit_column_sines(w)
 
 
+# Compile time matters as much as run time for a command-line calibration (a cold run on a
+# measured data set was 25 s of compiling, for 0.1 s of solving): every solve of a
+# calibration (the first, the noise and robust-loss rounds) goes through this one compiled
+# function, started from an explicit x0 so that the traced program is always the same.
 _solve_jit = jax.jit(solve_base, static_argnames=("solver",))
+_data_rows = jax.jit(Problem.data_residuals)
 
 
 @partial(jax.jit, static_argnames=("kept",))
@@ -144,6 +143,21 @@ def _finish(problem: Problem, solution, x0: jax.Array, kept):
     cov_unit = (r_inv @ r_inv.T) / jnp.outer(solution.scale, solution.scale)
     x_final = x0.at[jnp.asarray(kept)].set(solution.x)
     return cov_unit, singular, x_final, problem.data_residuals(x_final)
+
+
+@jax.jit
+def _sizes(problem: Problem, x0, x1):
+    """Per term, the configuration sizes (and pose orientation sizes) at x0 and at x1."""
+    out = []
+    for x in (x0, x1):
+        unknowns, params = problem.split(x)
+        out.append(
+            [
+                configuration_sizes(problem.structure, params, u, term)
+                for term, u in zip(problem.terms, unknowns, strict=True)
+            ]
+        )
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -236,12 +250,12 @@ class CalibrationResult:
         out.update(before=[], after=[])
         orientation = {"orientation_before": [], "orientation_after": []}
         names = self.robot.structure.tool_names
-        before_u, before_p = self.problem.split(jnp.asarray(self.x_initial))
-        after_u, after_p = self.problem.split(jnp.asarray(self.x))
-        structure = self.problem.structure
+        before, after = jax.device_get(
+            _sizes(self.problem, jnp.asarray(self.x_initial), jnp.asarray(self.x))
+        )
         for t, term in enumerate(self.problem.terms):
-            size0, rot0 = configuration_sizes(structure, before_p, before_u[t], term)
-            size1, rot1 = configuration_sizes(structure, after_p, after_u[t], term)
+            size0, rot0 = before[t]
+            size1, rot1 = after[t]
             labels = np.asarray(term.labels)
             tools = np.asarray(term.tools)
             for i in range(term.n_configs):
@@ -599,11 +613,12 @@ def _calibrate_robot(
     row_scale = 1.0 / noise if noise is not None else 1.0
     check = not allow_weak_data and not prior_kept
     solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
-    fast, solution = _check_and_solve(solved, x0, options, kept, solver, check)
+    fast = _excitation(solved, x0, kept) if check else None
+    solution = _solve_jit(solved.restrict(kept, x0), options, solver, x0[jnp.asarray(kept)])
     # Refuse weak data before anything else is read back (the solve runs meanwhile).
     excitation = _check_excitation(solved, x0, kept, fast) if check else None
     iterations = int(solution.iterations)
-    data0 = np.asarray(jax.jit(Problem.data_residuals)(problem, x0))
+    data0 = np.asarray(_data_rows(problem, x0))
     rms_before = float(np.sqrt(np.mean(data0**2)))
 
     if prior_kept and noise is None:
@@ -639,7 +654,7 @@ def _calibrate_robot(
     if loss != "linear":
         for _ in range(_IRLS_MAX_ROUNDS):
             x_now = jnp.asarray(x0).at[jnp.asarray(kept)].set(solution.x)
-            rows = np.asarray(jax.jit(Problem.data_residuals)(problem, x_now))
+            rows = np.asarray(_data_rows(problem, x_now))
             new = _robust_weights(problem, rows, base_weights, loss)
             if (
                 robust_weights is not None
@@ -663,7 +678,7 @@ def _calibrate_robot(
                 )
 
     cov_unit, singular, x_final, rows = jax.device_get(_finish(solved, solution, x0, kept))
-    final = np.asarray(jax.jit(Problem.data_residuals)(problem, jnp.asarray(x_final)))
+    final = np.asarray(_data_rows(problem, jnp.asarray(x_final)))
     if noise is not None or prior_kept:
         cov = cov_unit
         sigma = 1.0 / row_scale

@@ -1,5 +1,7 @@
 """`jaxcal demo` (what `make demo` runs): the whole calibration process, simulated, on the
-bundled PUMA 560, by the classical method, method 1 (known plane) and method 2 (unknown plane).
+bundled PUMA 560, by the classical method, method 1 (known plane) and method 2 (unknown plane);
+then a calibration on measured data (a Franka Panda of the MUKCa data set) scored on data it
+never saw.
 
 A "real" robot (nominal plus errors) takes the data: an external sensor measures positions for
 the classical method; for the planar methods the real robot is driven until its terminal point
@@ -127,8 +129,56 @@ def run(args) -> int:
         print(f"  {label}: non-identifiable {dropped}")
     path = _plot(plots, Path(args.out))
     print(f"\nplot of held-out residuals before/after: {path}")
+    measured_panda()
     print(f"done in {time.perf_counter() - started:.1f} s")
     return 0
+
+
+# The measured part: a Franka Panda of the MUKCa data (MIT licence, jaxcal/data/mukca/), a ball
+# on the flange seated by hand in two sockets 50 mm apart, at two positions of the tool.
+PANDA_TRAIN, PANDA_TEST = "front.csv", "right.csv"
+SOCKETS = {(0, 1): 0.050}
+PANDA_PRIOR = (2e-3, 5e-3)  # m, rad: how far a Panda's geometry plausibly is from its URDF
+
+
+def measured_panda() -> dict:
+    """Calibrate the MUKCa Panda on one position of the two-socket tool (point method, the
+    50 mm socket distance, a prior), then score it on the other position, which it never
+    saw: the mean distance of each predicted ball centre to the mean of its socket (the
+    source's metric) and the distance between the two sockets."""
+    from ._bundled import bundled_path
+    from ._calibrate import calibrate
+    from ._data import load_data
+    from ._methods import Context, get_method
+    from ._priors import PriorSpec
+    from ._robot_io import load_robot
+    from ._validate import validate
+
+    robot = load_robot(bundled_robot_path("panda_mukca"))
+    method = get_method("point")
+    context = Context(distances=SOCKETS)
+
+    def term(name):
+        data = load_data(bundled_path("data", "mukca", name), robot, "point")
+        return method.build_term(robot, data, context)
+
+    train, test = term(PANDA_TRAIN), term(PANDA_TEST)
+    result = calibrate(robot, train, prior=PriorSpec(length=PANDA_PRIOR[0], angle=PANDA_PRIOR[1]))
+    before, after = validate(robot, test), validate(result.robot, test)
+    gap_before = before["point_distances"][0]["distance"]
+    gap_after = after["point_distances"][0]["distance"]
+    print(
+        f"\nmeasured: {robot.name} (MUKCa data, MIT licence), ball seated by hand in two "
+        f"sockets 50 mm apart; calibrated on {PANDA_TRAIN} ({train.n_configs} configurations, "
+        f"point method + the 50 mm distance, prior {PANDA_PRIOR[0] * 1e3:g} mm / "
+        f"{PANDA_PRIOR[1] * 1e3:g} mrad), {result.status} after {result.iterations} iterations"
+    )
+    print(
+        f"  scored on {PANDA_TEST} ({test.n_configs} configurations it never saw): mean ball "
+        f"error {_mm(before['mean'])} -> {_mm(after['mean'])} mm, socket distance "
+        f"{_mm(gap_before)} -> {_mm(gap_after)} mm (caliper: 50 mm)"
+    )
+    return {"result": result, "before": before, "after": after}
 
 
 def _mm(value: float) -> str:

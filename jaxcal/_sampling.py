@@ -130,11 +130,14 @@ def _draw_until_found(robot: Robot, n: int, project, rng, max_rounds: int):
     only converged readings inside the joint ranges. Returns (readings, found mask)."""
     found = np.zeros((n, robot.n_joints))
     done = np.zeros(n, dtype=bool)
+    # One batch size for every round (the missing ones repeated to fill it): one compiled
+    # projection, where a shrinking batch compiled it again for each size (1.2-1.4 s each).
+    size = _bucket(2 * n)
     for _ in range(max_rounds):
         todo = np.flatnonzero(~done)
         if todo.size == 0:
             break
-        idx = np.resize(todo, _bucket(2 * todo.size))
+        idx = np.resize(todo, size)
         q, converged = project(idx, random_joints(robot, idx.size, rng, margin=0.02))
         good = converged & _within_ranges(robot, q) & np.all(np.isfinite(q), axis=1)
         for k in np.flatnonzero(good):
