@@ -441,6 +441,25 @@ def _tool_prior(robot: Robot, spec: PriorSpec, regular: Robot) -> PriorSpec:
     return dataclasses.replace(spec, per_parameter=kept)
 
 
+def _polar_tool_floored(robot: Robot, identifiability: Identifiability) -> bool:
+    """Whether a frame tool keeps alpha but drops d in the rank analysis: its terminal point
+    sits at sqrt(d^2 + r^2 sin^2 alpha) from the flange axis, so with d held at nominal no
+    estimate can bring it nearer than |d| (INTERFACE.md section 7; a measured IRB 120 point
+    5 mm off the axis cannot be reached from a nominal 13 mm). The rank analysis cannot see
+    this: the kept set is full-rank locally."""
+    t = robot.n_joints + 1
+    for tool in robot.structure.tools:
+        if tool.kind == "point":
+            continue
+        suffix = f".{tool.name}" if tool.name else ""
+        if (
+            f"d{t}{suffix}" in identifiability.non_identifiable
+            and f"alpha{t}{suffix}" in identifiability.identifiable
+        ):
+            return True
+    return False
+
+
 def calibrate(
     robot: Robot,
     terms: Term | list[Term] | tuple[Term, ...],
@@ -508,14 +527,24 @@ def calibrate(
         and identifiability is None
         and not names_tool
     )
-    first = _calibrate_robot(
-        robot, terms, solver, options, prefer, identifiability, seed, loss, allow_weak_data,
-        free, fix, prior, noise, plausible,
-    )  # fmt: skip
-    if first.status == "converged" or not can_regularise:
-        return first
-    # The file's tool form did not end well (a stall, the iteration limit, an implausible
-    # robot): identify the tools as points, the regular form, and keep the better outcome.
+    problem = Problem(robot.structure, terms)
+    fixed = fixed_names(problem.parameter_names, robot.parameter_names, free, fix)
+    if identifiability is None:
+        identifiability = structural_identifiability(
+            robot, problem, seed=seed, prefer=prefer, fixed=fixed
+        )
+    if can_regularise and _polar_tool_floored(robot, identifiability):
+        first = None
+    else:
+        first = _calibrate_robot(
+            robot, terms, solver, options, prefer, identifiability, seed, loss,
+            allow_weak_data, free, fix, prior, noise, plausible,
+        )  # fmt: skip
+        if first.status == "converged" or not can_regularise:
+            return first
+    # The file's tool form cannot reach every point (see `_polar_tool_floored`), or it did not
+    # end well (a stall, the iteration limit, an implausible robot): identify the tools as
+    # points, the regular form (and keep the better outcome).
     spec = PriorSpec.from_table(robot.info.prior)
     if isinstance(prior, dict):
         prior = PriorSpec.from_table(prior)
@@ -525,14 +554,21 @@ def calibrate(
         regular, terms, solver, options, prefer, None, seed, loss, allow_weak_data, free, fix,
         spec, noise, plausible,
     )  # fmt: skip
+    why = (
+        "cannot bring the point nearer the flange axis than |d|"
+        if first is None
+        else (f"ended {first.status}")
+    )
     second = dataclasses.replace(
         second,
         robot=with_tool_points_of(robot, second.robot),
         nominal=robot,
         tool_form="point",
         message=f"{second.message} (tools identified as points, x y z in frame n: the "
-        f"file's form ended {first.status})",
+        f"file's polar tool form {why})",
     )
+    if first is None:
+        return second
 
     def rank(result):
         return (result.status != "converged", result.status != IMPLAUSIBLE, result.rms_after)
@@ -623,31 +659,52 @@ def _calibrate_robot(
 
     if prior_kept and noise is None:
         # Empirical Bayes: the noise that makes the data rows' mean square, over their
-        # effective degrees of freedom, equal 1; started from the nominal robot's RMS (a
-        # strong prior first), so the iteration approaches its fixed point from above.
-        estimate = max(rms_before, 1e-12)
-        for _ in range(_NOISE_ROUNDS):
-            row_scale = 1.0 / estimate
-            solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
-            solution = _solve_jit(solved.restrict(kept, x0), options, solver, solution.x)
-            iterations += int(solution.iterations)
-            cov_unit, _, x_now, rows = jax.device_get(_finish(solved, solution, x0, kept))
-            variance = np.diagonal(cov_unit)
-            shares = [
-                1.0 - variance[k] / prior_kept[n] ** 2
-                for k, n in enumerate(kept_names)
-                if n in prior_kept
-            ]
-            effective = m - problem.dof_used - (b - len(prior_kept)) - sum(shares)
-            new = float(np.sqrt(np.sum((rows / row_scale) ** 2) / max(effective, 1.0)))
-            converged_noise = abs(new / estimate - 1.0) < _NOISE_TOL
-            estimate = max(new, 1e-12)
-            if converged_noise:
-                break
+        # effective degrees of freedom, equal 1. Its fixed-point iteration can have two ends:
+        # from above (a strong prior first) it may stop at a robot held near nominal when the
+        # prior is too tight for the robot; from below (the data first) at a collapsed robot
+        # in a degenerate valley. Both are run, and the one the data make more probable (the
+        # larger marginal likelihood, Laplace approximation) is kept.
+        def fixed_point(estimate, solution):
+            rounds = 0
+            for _ in range(_NOISE_ROUNDS):
+                scale = 1.0 / estimate
+                trial = _scaled(problem, base_weights, scale).with_prior(prior_rows)
+                solution = _solve_jit(trial.restrict(kept, x0), options, solver, solution.x)
+                rounds += int(solution.iterations)
+                cov_unit, singular, _, rows = jax.device_get(_finish(trial, solution, x0, kept))
+                variance = np.diagonal(cov_unit)
+                shares = [
+                    1.0 - variance[k] / prior_kept[n] ** 2
+                    for k, n in enumerate(kept_names)
+                    if n in prior_kept
+                ]
+                effective = m - problem.dof_used - (b - len(prior_kept)) - sum(shares)
+                new = float(np.sqrt(np.sum((rows / scale) ** 2) / max(effective, 1.0)))
+                done = abs(new / estimate - 1.0) < _NOISE_TOL
+                estimate = max(new, 1e-12)
+                if done:
+                    break
+            scale = 1.0 / estimate
+            trial = _scaled(problem, base_weights, scale).with_prior(prior_rows)
+            solution = _solve_jit(trial.restrict(kept, x0), options, solver, solution.x)
+            rounds += int(solution.iterations)
+            _, singular, _, _ = jax.device_get(_finish(trial, solution, x0, kept))
+            log_det = 2.0 * np.sum(np.log(np.maximum(singular, 1e-300))) + 2.0 * np.sum(
+                np.log(np.asarray(solution.scale))
+            )
+            evidence = -float(solution.cost) - 0.5 * log_det - m * np.log(estimate)
+            return estimate, solution, rounds, evidence
+
+        first = solution
+        ends = [
+            fixed_point(max(rms_before, 1e-12), first),
+            fixed_point(max(rms_before * 1e-3, 1e-12), first),
+        ]
+        ends = [e for e in ends if np.isfinite(e[3])] or ends
+        estimate, solution, _, _ = max(ends, key=lambda e: e[3])
+        iterations += sum(e[2] for e in ends)
         row_scale = 1.0 / estimate
         solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
-        solution = _solve_jit(solved.restrict(kept, x0), options, solver, solution.x)
-        iterations += int(solution.iterations)
 
     downweighted = []
     robust_weights = None

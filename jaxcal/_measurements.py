@@ -317,8 +317,19 @@ def weighted_rows(structure: RobotStructure, params, unknowns, term: Term) -> ja
     rows = (term.weight[:, None] * term_residual(structure, params, unknowns, term)).reshape(-1)
     if not term.pairs:
         return rows
-    pair = jnp.mean(term.weight) * pair_residual(structure, params, term)
+    pair = jnp.mean(term.weight) * _pair_weights(term) * pair_residual(structure, params, term)
     return jnp.concatenate([rows, pair])
+
+
+def _pair_weights(term: Term) -> jax.Array:
+    """Per known distance, 1 / sqrt(1/n_a + 1/n_b): the data alone determine the gap between
+    two fitted points (group means of n_a and n_b configurations) to noise x sqrt(1/n_a +
+    1/n_b), and a caliper-checked artefact is known better than that, so its row weighs as
+    much as the data that fit the two points."""
+    counts = jax.ops.segment_sum(
+        jnp.ones(term.n_configs), term.labels, num_segments=term.n_labels
+    )
+    return jnp.stack([1.0 / jnp.sqrt(1.0 / counts[a] + 1.0 / counts[b]) for a, b in term.pairs])
 
 
 def configuration_sizes(structure: RobotStructure, params, unknowns, term: Term):

@@ -63,9 +63,14 @@ def test_outliers_do_not_spoil_the_calibration(puma, touches, loss):
     assert _held_out_error(robust.robot, plane, held) <= 1.5 * clean_error
     # Without the robust loss the misfires do spoil it (the test can fail for a reason).
     assert _held_out_error(plain.robot, plane, held) > 1.5 * clean_error
-    flagged = {d["configuration"] for d in robust.downweighted}
-    assert set(bad.tolist()) <= flagged
-    assert len(flagged) <= 3 + 5  # a few noisy inliers at most besides the misfires
+    weights = {d["configuration"]: d["weight"] for d in robust.downweighted}
+    assert set(bad.tolist()) <= set(weights)
+    # The misfires (5 mm, hundreds of noise sigmas) get almost no weight; the few inliers
+    # also listed (weight < 0.5: beyond ~2.4 robust sigmas for Cauchy, ~2.7 for Huber, a
+    # few percent of Gaussian noise) keep a borderline weight, never an outlier's.
+    assert all(weights[int(b)] < 0.05 for b in bad)
+    inliers = [w for c, w in weights.items() if c not in set(bad.tolist())]
+    assert len(inliers) <= 10 and all(w > 0.3 for w in inliers), inliers
     report = robust.report("plane-known")
     assert report["loss"] == loss and report["downweighted"]
 
