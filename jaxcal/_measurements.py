@@ -326,9 +326,7 @@ def _pair_weights(term: Term) -> jax.Array:
     two fitted points (group means of n_a and n_b configurations) to noise x sqrt(1/n_a +
     1/n_b), and a caliper-checked artefact is known better than that, so its row weighs as
     much as the data that fit the two points."""
-    counts = jax.ops.segment_sum(
-        jnp.ones(term.n_configs), term.labels, num_segments=term.n_labels
-    )
+    counts = jax.ops.segment_sum(jnp.ones(term.n_configs), term.labels, num_segments=term.n_labels)
     return jnp.stack([1.0 / jnp.sqrt(1.0 / counts[a] + 1.0 / counts[b]) for a, b in term.pairs])
 
 
