@@ -27,10 +27,7 @@ from ._sampling import (
     _project_to_planes,
     _project_to_points,
     generic_plane,
-    joints_meeting,
-    joints_on_planes,
     random_joints,
-    reachable_points,
 )
 from ._so3 import exp_so3, log_so3
 
@@ -121,26 +118,37 @@ def simulate_data(
         if not used_planes:
             used_planes = {0: Plane.coerce(generic_plane(nominal, rng))}
         plane_ids = np.array(sorted(used_planes))
-        ids = plane_ids[np.arange(n_configs) % len(plane_ids)]
-        normals = np.array([used_planes[p].normal for p in plane_ids])
-        offsets = np.array([used_planes[p].offset for p in plane_ids])
-        index = np.searchsorted(plane_ids, ids)
-        shifts = noise.sensor * rng.normal(size=n_configs)
-        tool_rows = np.resize(np.asarray(tools, dtype=np.int32), n_configs)
-        true_joints = joints_on_planes(
-            real, normals, offsets, n_configs, rng, index, shifts=shifts, tools=tool_rows
-        )
+        normals = jnp.asarray(np.array([used_planes[p].normal for p in plane_ids]))
+        offsets = jnp.asarray(np.array([used_planes[p].offset for p in plane_ids]))
+        tool_rows = jnp.asarray(np.resize(np.asarray(tools, dtype=np.int32), n_configs))
+        low, high = (jnp.asarray(b) for b in real.joint_bounds())
+
+        def draw(key, factor):
+            return _touch_planes_jit(
+                real.structure, real.params, key, n_configs, low, high, normals, offsets,
+                noise.sensor, factor, _per_row(real, tool_rows),
+            )  # fmt: skip
+
+        _, noisy, index, tool_out = _until_enough(draw, rng, PLANE_FACTOR, "plane", n_configs)
+        true_joints = noisy
+        ids = plane_ids[index]
+        tool_rows = np.asarray(tool_out) if tool_out is not None else None
         targets = np.zeros((n_configs, 0))
     elif kind == "point":
         n_groups = max(1, n_configs // group_size)
-        centres = reachable_points(nominal, n_groups, rng)
-        group_tools = np.resize(np.asarray(tools, dtype=np.int32), n_groups)
-        tool_rows = np.repeat(group_tools, group_size)
-        true_joints, ids = joints_meeting(real, centres, group_size, rng, tools=tool_rows)
-        if noise.sensor:
-            # A touch misses the common point by the probe's error: re-solve with moved targets.
-            moved = centres[ids] + noise.sensor * rng.normal(size=(len(ids), 3))
-            true_joints, _ = _reach_each(real, moved, true_joints, tool_rows)
+        group_tools = jnp.asarray(np.resize(np.asarray(tools, dtype=np.int32), n_groups))
+        low, high = (jnp.asarray(b) for b in real.joint_bounds())
+        sigma = jnp.full(n_groups, float(noise.sensor))
+
+        def draw(key, factor):
+            return _meet_points_jit(
+                real.structure, nominal.params, real.params, key, n_groups, group_size, low,
+                high, sigma, int(factor), _per_row(real, group_tools),
+            )  # fmt: skip
+
+        _, noisy, labels, tool_out = _until_enough(draw, rng, POINT_FACTOR, "point", n_groups)
+        true_joints, ids = noisy, labels
+        tool_rows = np.asarray(tool_out) if tool_out is not None else None
         targets = np.zeros((len(ids), 0))
     else:
         raise ValueError(f"jaxcal simulate does not simulate method {method!r}")
@@ -150,16 +158,27 @@ def simulate_data(
     return Dataset(method, readings, targets, ids, tool_rows), used_planes
 
 
-def _reach_each(robot, targets, start, tools):
-    q, gap = _project_to_points(
-        robot.structure,
-        robot.params,
-        jnp.asarray(start),
-        jnp.asarray(targets),
-        jnp.asarray(robot.joint_bounds()[0]),
-        jnp.asarray(tools, dtype=jnp.int32),
+def _per_row(robot: Robot, tools):
+    """Per-row tool indices only where the robot has several tools."""
+    return tools if robot.structure.n_tools > 1 else None
+
+
+def _until_enough(draw, rng, factor, what: str, count: int, attempts: int = 4):
+    """``draw(key, factor)`` -> (exact, noisy, labels, enough, tools) of the traced
+    simulator, redrawn with twice the random starts while some configurations are missing."""
+    import jax.random
+
+    for _ in range(attempts):
+        key = jax.random.key(int(rng.integers(2**31)))
+        exact, noisy, labels, enough, tools = draw(key, factor)
+        if bool(enough):
+            return np.asarray(exact), np.asarray(noisy), np.asarray(labels), tools
+        factor *= 2
+    raise ValueError(
+        f"{what} out of reach: not every one of the {count} {what}s could be reached within "
+        "the joint ranges by the real robot; give a "
+        + ("plane the robot reaches" if what == "plane" else "robot whose workspace is wider")
     )
-    return np.asarray(q), np.asarray(gap)
 
 
 # ----------------------------------------------------------------------------- traced
@@ -213,9 +232,6 @@ def touch_planes(
         steps=PLANE_STEPS,
     )  # fmt: skip
     ok = (jnp.abs(gap) < _GAP_TOL) & _in_range(q, low, high)
-    if tools is not None:
-        # A touch by tool k stays a touch by tool k: keep the wanted tool sequence.
-        ok = ok & (cand_tools == jnp.resize(tools, candidates))
     exact, order, enough = _first_valid(q, ok, n)
     index = index[order]
     chosen_tools = None if tools is None else cand_tools[order]
@@ -334,3 +350,7 @@ def simulate_traced(
         held_labels=held_labels,
         enough=enough,
     )
+
+
+_touch_planes_jit = jax.jit(touch_planes, static_argnums=(0, 3, 9))
+_meet_points_jit = jax.jit(meet_points, static_argnums=(0, 4, 5, 9))
