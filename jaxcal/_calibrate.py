@@ -513,6 +513,7 @@ def calibrate(
         ValueError: for an unknown solver or loss, bad patterns, too few measurements for the
             unknowns, or weak data.
     """
+    require_x64("calibrate")
     if isinstance(terms, Term):
         terms = (terms,)
     terms = tuple(terms)
