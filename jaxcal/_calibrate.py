@@ -517,6 +517,10 @@ def calibrate(
     if isinstance(terms, Term):
         terms = (terms,)
     terms = tuple(terms)
+    settings = dict(
+        solver=solver, options=options, prefer=prefer, seed=seed, loss=loss,
+        allow_weak_data=allow_weak_data, free=free, fix=fix, noise=noise, plausible=plausible,
+    )  # fmt: skip
     regular = with_point_tools(robot)
     tool_names = sorted(set(robot.parameter_names) - set(regular.parameter_names))
     patterns = split_patterns(free) + split_patterns(fix) + list(prefer or ())
@@ -538,9 +542,8 @@ def calibrate(
         first = None
     else:
         first = _calibrate_robot(
-            robot, terms, solver, options, prefer, identifiability, seed, loss,
-            allow_weak_data, free, fix, prior, noise, plausible,
-        )  # fmt: skip
+            robot, terms, identifiability=identifiability, prior=prior, **settings
+        )
         if first.status == "converged" or not can_regularise:
             return first
     # The file's tool form cannot reach every point (see `_polar_tool_floored`), or it did not
@@ -551,10 +554,7 @@ def calibrate(
         prior = PriorSpec.from_table(prior)
     spec = _tool_prior(robot, spec.merged(prior), regular)
     regular = Robot(regular.structure, regular.params, dataclasses.replace(robot.info, prior={}))
-    second = _calibrate_robot(
-        regular, terms, solver, options, prefer, None, seed, loss, allow_weak_data, free, fix,
-        spec, noise, plausible,
-    )  # fmt: skip
+    second = _calibrate_robot(regular, terms, identifiability=None, prior=spec, **settings)
     why = (
         "cannot bring the point nearer the flange axis than |d|"
         if first is None
@@ -578,21 +578,9 @@ def calibrate(
 
 
 def _calibrate_robot(
-    robot: Robot,
-    terms: Term | list[Term] | tuple[Term, ...],
-    solver: str = "lm",
-    options: SolverOptions | None = None,
-    prefer=None,
-    identifiability: Identifiability | None = None,
-    seed: int = 0,
-    loss: str = "linear",
-    allow_weak_data: bool = False,
-    free=None,
-    fix=None,
-    prior: PriorSpec | dict | None = None,
-    noise: float | None = None,
-    plausible: Plausibility | None = None,
-) -> CalibrationResult:
+    robot: Robot, terms, *, solver, options, prefer, identifiability, seed, loss,
+    allow_weak_data, free, fix, prior, noise, plausible,
+) -> CalibrationResult:  # fmt: skip
     """`calibrate` on the robot as given (its own tool forms)."""
     require_x64("calibrate")
     if solver not in SOLVERS:
