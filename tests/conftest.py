@@ -8,6 +8,7 @@ import jax
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
+from props_support import QUAD_TOML, simulate_bases
 
 import jaxcal  # noqa: E402
 
@@ -156,6 +157,35 @@ def iiwa7() -> jaxcal.Robot:
 def zoo(request) -> jaxcal.Robot:
     """Every zoo robot in turn: the four configs and the two synthetic ones."""
     return zoo_robot(request.param)
+
+
+# The property tests' robot and data (tests/props_support.py), made once per session: every
+# test_props_* file and test_fixed_regressions.py share them.
+
+
+@pytest.fixture(scope="session")
+def work(tmp_path_factory) -> Path:
+    """A folder for hypothesis examples (`props_support.fresh_dir` makes one per example)."""
+    return tmp_path_factory.mktemp("props")
+
+
+@pytest.fixture(scope="session")
+def quad_dir(tmp_path_factory) -> Path:
+    """A folder with the quad robot (quad.toml) and its simulated data (see `bases`)."""
+    folder = tmp_path_factory.mktemp("quad")
+    (folder / "quad.toml").write_text(QUAD_TOML)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def bases(quad_dir):
+    """Per method: quad data simulated by ``jaxcal simulate`` and its calibration report."""
+    return simulate_bases(quad_dir)
+
+
+@pytest.fixture(scope="session")
+def quad(quad_dir) -> jaxcal.Robot:
+    return jaxcal.load_robot(quad_dir / "quad.toml")
 
 
 def tree_allclose(a, b, rtol: float = 0.0, atol: float = 1e-12) -> bool:
