@@ -9,32 +9,16 @@ from pathlib import Path
 import numpy as np
 import numpy_oracle
 import pytest
+from props_support import assert_user_error, cli
 
 import jaxcal
-from jaxcal.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 PUMA = str(ROOT / "configs" / "puma560.toml")
 
 
-def run(argv, capsys):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def assert_user_error(code, err, *fragments):
-    assert code == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("jaxcal: error: ")
-    assert "Traceback" not in err
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
-
-
 def test_identifiable_json_keys(capsys):
-    code, out, _ = run(["identifiable", PUMA, "--method", "position", "--json"], capsys)
+    code, out, _ = cli(*["identifiable", PUMA, "--method", "position", "--json"])
     assert code == 0
     doc = json.loads(out)
     for key in (
@@ -55,8 +39,8 @@ def test_identifiable_json_keys(capsys):
 
 def test_simulate_then_calibrate_position(tmp_path, capsys):
     data, truth = tmp_path / "pos.csv", tmp_path / "true.toml"
-    code, _, err = run(
-        [
+    code, _, err = cli(
+        *[
             "simulate",
             PUMA,
             "--method",
@@ -71,13 +55,12 @@ def test_simulate_then_calibrate_position(tmp_path, capsys):
             "0.005",
             "--seed",
             3,
-        ],
-        capsys,
+        ]
     )
     assert code == 0, err
     cal, report = tmp_path / "cal.toml", tmp_path / "report.json"
-    code, _, err = run(
-        ["calibrate", PUMA, data, "--method", "position", "--out", cal, "--report", report], capsys
+    code, _, err = cli(
+        *["calibrate", PUMA, data, "--method", "position", "--out", cal, "--report", report]
     )
     assert code == 0, err
     doc = json.loads(report.read_text())
@@ -109,8 +92,8 @@ def test_simulate_then_calibrate_position(tmp_path, capsys):
 def test_simulate_and_calibrate_plane_known_with_negative_coefficients(tmp_path, capsys):
     data, truth = tmp_path / "touch.csv", tmp_path / "true.toml"
     plane = "--plane=0.3,0.2,-1.5"
-    code, _, err = run(
-        [
+    code, _, err = cli(
+        *[
             "simulate",
             PUMA,
             "--method",
@@ -124,13 +107,12 @@ def test_simulate_and_calibrate_plane_known_with_negative_coefficients(tmp_path,
             plane,
             "--seed",
             4,
-        ],
-        capsys,
+        ]
     )
     assert code == 0, err
     cal, report = tmp_path / "cal.toml", tmp_path / "r.json"
-    code, out, err = run(
-        [
+    code, out, err = cli(
+        *[
             "calibrate",
             PUMA,
             data,
@@ -141,8 +123,7 @@ def test_simulate_and_calibrate_plane_known_with_negative_coefficients(tmp_path,
             cal,
             "--report",
             report,
-        ],
-        capsys,
+        ]
     )
     assert code == 0, err
     doc = json.loads(report.read_text())
@@ -151,7 +132,7 @@ def test_simulate_and_calibrate_plane_known_with_negative_coefficients(tmp_path,
 
 
 def test_paper_example_runs(capsys):
-    code, out, _ = run(["paper-example"], capsys)
+    code, out, _ = cli(*["paper-example"])
     assert code == 0
     assert "unknown plane coefficients plane0.a, plane0.b, plane0.c: identifiable" in out
 
@@ -221,7 +202,7 @@ def test_user_mistakes_are_one_line_and_exit_2(case, inputs, tmp_path, capsys):
     build, fragment = CASES[case]
     argv = build(robot, data)
     before = {p: p.read_bytes() for p in (robot, data) if p.exists()}
-    code, _, err = run(argv + ["--method", "position", "--out", tmp_path / "out.toml"], capsys)
+    code, _, err = cli(*argv + ["--method", "position", "--out", tmp_path / "out.toml"])
     assert_user_error(code, err, fragment)
     assert {p: p.read_bytes() for p in before} == before
     assert not (tmp_path / "out.toml").exists()
@@ -229,12 +210,12 @@ def test_user_mistakes_are_one_line_and_exit_2(case, inputs, tmp_path, capsys):
 
 def test_unknown_method_and_solver(inputs, tmp_path, capsys):
     robot, data = inputs
-    code, _, err = run(
-        ["calibrate", robot, data, "--method", "plane", "--out", tmp_path / "o.toml"], capsys
+    code, _, err = cli(
+        *["calibrate", robot, data, "--method", "plane", "--out", tmp_path / "o.toml"]
     )
     assert_user_error(code, err, "method")
-    code, _, err = run(
-        [
+    code, _, err = cli(
+        *[
             "calibrate",
             robot,
             data,
@@ -244,8 +225,7 @@ def test_unknown_method_and_solver(inputs, tmp_path, capsys):
             "bfgs",
             "--out",
             tmp_path / "o.toml",
-        ],
-        capsys,
+        ]
     )
     assert_user_error(code, err, "solver")
 
@@ -254,16 +234,16 @@ def test_too_few_configurations(inputs, tmp_path, capsys):
     robot, data = inputs
     lines = data.read_text().splitlines()
     data.write_text("\n".join(lines[:6]) + "\n")
-    code, _, err = run(
-        ["calibrate", robot, data, "--method", "position", "--out", tmp_path / "o.toml"], capsys
+    code, _, err = cli(
+        *["calibrate", robot, data, "--method", "position", "--out", tmp_path / "o.toml"]
     )
     assert_user_error(code, err, "too few measurements")
 
 
 def test_degenerate_plane(inputs, tmp_path, capsys):
     robot, _ = inputs
-    code, _, err = run(
-        [
+    code, _, err = cli(
+        *[
             "simulate",
             robot,
             "--method",
@@ -276,8 +256,7 @@ def test_degenerate_plane(inputs, tmp_path, capsys):
             tmp_path / "t.toml",
             "--plane",
             "0,0,0",
-        ],
-        capsys,
+        ]
     )
     assert_user_error(code, err, "degenerate")
 
@@ -285,14 +264,12 @@ def test_degenerate_plane(inputs, tmp_path, capsys):
 def test_outputs_never_overwrite_inputs_or_existing_files(inputs, tmp_path, capsys):
     robot, data = inputs
     original = data.read_bytes()
-    code, _, err = run(["calibrate", robot, data, "--method", "position", "--out", data], capsys)
+    code, _, err = cli(*["calibrate", robot, data, "--method", "position", "--out", data])
     assert_user_error(code, err, "input")
     assert data.read_bytes() == original
     existing = tmp_path / "existing.toml"
     existing.write_text("keep me")
-    code, _, err = run(
-        ["calibrate", robot, data, "--method", "position", "--out", existing], capsys
-    )
+    code, _, err = cli(*["calibrate", robot, data, "--method", "position", "--out", existing])
     assert_user_error(code, err, "--force")
     assert existing.read_text() == "keep me"
 

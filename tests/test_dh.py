@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from props_support import cli
 
 import jaxcal
-from jaxcal.cli import main
 
 TOL = 1e-9
 
@@ -91,19 +91,13 @@ def write_table(path: Path, rows, header="type,a,alpha,d,theta") -> Path:
     return path
 
 
-def run(argv, capsys):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 @pytest.mark.parametrize("name", sorted(TABLES))
 def test_dh_tables_give_the_dh_product(tmp_path, capsys, name):
     convention, deg, rows = TABLES[name]
     table = write_table(tmp_path / f"{name}.csv", rows)
     out = tmp_path / f"{name}.toml"
     argv = ["import-dh", table, "--convention", convention, "--out", out]
-    code, text, err = run(argv + (["--angle-unit", "deg"] if deg else []), capsys)
+    code, text, err = cli(*argv + (["--angle-unit", "deg"] if deg else []))
     assert code == 0, err
     assert "FK check" in text
     robot = jaxcal.load_robot(out)
@@ -121,7 +115,7 @@ def test_dh_columns_in_any_order(tmp_path, capsys):
     shuffled = [(r[4], r[3], r[0], r[2], r[1]) for r in rows]
     table = write_table(tmp_path / "t.csv", shuffled, header="theta, d, type, alpha, a")
     out = tmp_path / "t.toml"
-    code, _, err = run(["import-dh", table, "--convention", "dh", "--out", out], capsys)
+    code, _, err = cli(*["import-dh", table, "--convention", "dh", "--out", out])
     assert code == 0, err
     q = np.linspace(-1, 1, 6)
     assert np.allclose(jaxcal.dgm(jaxcal.load_robot(out), q), product(rows, "dh", q, False))
@@ -142,7 +136,7 @@ def test_dh_columns_in_any_order(tmp_path, capsys):
 def test_dh_errors_are_one_line(tmp_path, capsys, header, row, fragment):
     table = tmp_path / "bad.csv"
     table.write_text(f"{header}\n{row}\n")
-    code, _, err = run(["import-dh", table, "--convention", "dh", "--out", tmp_path / "o"], capsys)
+    code, _, err = cli(*["import-dh", table, "--convention", "dh", "--out", tmp_path / "o"])
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("jaxcal: error: "), err
@@ -152,5 +146,5 @@ def test_dh_errors_are_one_line(tmp_path, capsys, header, row, fragment):
 
 def test_dh_unknown_convention(tmp_path, capsys):
     table = write_table(tmp_path / "t.csv", TABLES["ur5-dh"][2])
-    code, _, err = run(["import-dh", table, "--convention", "sdh", "--out", tmp_path / "o"], capsys)
+    code, _, err = cli(*["import-dh", table, "--convention", "sdh", "--out", tmp_path / "o"])
     assert code == 2 and "invalid choice" in err

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from props_support import assert_user_error, cli
 
 import jaxcal
 from jaxcal._html import calibration_page, study_page
@@ -556,21 +557,6 @@ def test_study_page_without_varied_axes_says_so():
 # ----------------------------------------------------------------------------- command line
 
 
-def run(argv, capsys):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def assert_user_error(code, err, *fragments):
-    assert code == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("jaxcal: error: ")
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
-
-
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory):
     """One real calibration (plane-unknown, PUMA 560) with --report and --html."""
@@ -625,7 +611,7 @@ def test_calibrate_html_matches_its_report(calibrated):
 def test_report_command_end_to_end(calibrated, capsys):
     tmp, _ = calibrated
     out = tmp / "page.html"
-    code, stdout, err = run(["report", tmp / "report.json", "--out", out], capsys)
+    code, stdout, err = cli(*["report", tmp / "report.json", "--out", out])
     assert code == 0, err
     text = out.read_text()
     page = parse(text)
@@ -646,9 +632,9 @@ def test_report_command_end_to_end(calibrated, capsys):
         plane["c"],
     ]
     # An existing output is kept without --force, replaced with it.
-    code, _, err = run(["report", tmp / "report.json", "--out", out], capsys)
+    code, _, err = cli(*["report", tmp / "report.json", "--out", out])
     assert_user_error(code, err, "already exists", "--force")
-    code, _, err = run(["report", tmp / "report.json", "--out", out, "--force"], capsys)
+    code, _, err = cli(*["report", tmp / "report.json", "--out", out, "--force"])
     assert code == 0, err
 
 
@@ -659,7 +645,7 @@ def test_report_data_without_residuals_says_so(calibrated, capsys):
     path = tmp / "old.json"
     path.write_text(json.dumps(report))
     out = tmp / "old.html"
-    code, _, err = run(["report", path, "--data", tmp / "touch.csv", "--out", out], capsys)
+    code, _, err = cli(*["report", path, "--data", tmp / "touch.csv", "--out", out])
     assert code == 0
     assert "per-configuration residuals need a report" in err
     residuals = section(parse(out.read_text()), "residuals").text()
@@ -674,7 +660,7 @@ def test_report_command_on_a_study_folder(tmp_path, capsys):
     study = {"study": "s.toml", "digest": "d1", "trials": 4, "seed": 3, "devices": ["cpu:0"]}
     (folder / "study.json").write_text(json.dumps(study))
     out = tmp_path / "study.html"
-    code, _, err = run(["report", folder / "summary.json", "--out", out], capsys)
+    code, _, err = cli(*["report", folder / "summary.json", "--out", out])
     assert code == 0, err
     page = parse(out.read_text())
     block = page.json_block("report-data")
@@ -701,21 +687,21 @@ def test_report_command_on_a_study_folder(tmp_path, capsys):
 def test_report_bad_input_is_one_line(tmp_path, capsys, content, fragments):
     path = tmp_path / "bad.json"
     path.write_text(content)
-    code, _, err = run(["report", path, "--out", tmp_path / "out.html"], capsys)
+    code, _, err = cli(*["report", path, "--out", tmp_path / "out.html"])
     assert_user_error(code, err, str(path), *fragments)
     assert not (tmp_path / "out.html").exists()
 
 
 def test_report_missing_file_and_input_as_output(tmp_path, capsys):
-    code, _, err = run(["report", tmp_path / "none.json", "--out", tmp_path / "o.html"], capsys)
+    code, _, err = cli(*["report", tmp_path / "none.json", "--out", tmp_path / "o.html"])
     assert_user_error(code, err, "not found")
     path = tmp_path / "r.json"
     path.write_text(json.dumps(MINIMAL))
-    code, _, err = run(["report", path, "--out", path, "--force"], capsys)
+    code, _, err = cli(*["report", path, "--out", path, "--force"])
     assert_user_error(code, err, "also an input")
     assert json.loads(path.read_text()) == MINIMAL
-    code, _, err = run(
-        ["report", path, "--data", tmp_path / "no.csv", "--out", tmp_path / "o.html"], capsys
+    code, _, err = cli(
+        *["report", path, "--data", tmp_path / "no.csv", "--out", tmp_path / "o.html"]
     )
     assert_user_error(code, err, "no.csv")
 

@@ -6,18 +6,16 @@ standards, held-out validation, and one-line errors for every new option."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 
 import numpy as np
 import numpy_oracle as oracle
 import pytest
+from props_support import cli
 
 import jaxcal
 from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
-from jaxcal.cli import main
 
 # --- an independent FK of the new forms ------------------------------------------------------
 
@@ -347,7 +345,7 @@ def test_validate_figures_equal_a_numpy_computation(puma, tmp_path):
     # The command line prints the same object.
     path = tmp_path / "pos.csv"
     jaxcal.save_data(path, puma, "position", data.joints, data.targets)
-    code, out, _ = _cli("validate", jaxcal.bundled_robot_path("puma560"), path, "--method",
+    code, out, _ = cli("validate", jaxcal.bundled_robot_path("puma560"), path, "--method",
                         "position", "--json")  # fmt: skip
     assert code == 0
     printed = json.loads(out)
@@ -375,7 +373,7 @@ def test_holdout_keeps_configurations_out_and_scores_them(puma, tmp_path):
     path = tmp_path / "pos.csv"
     jaxcal.save_data(path, puma, "position", data.joints, data.targets)
     report = tmp_path / "report.json"
-    code, _, err = _cli(
+    code, _, err = cli(
         "calibrate", jaxcal.bundled_robot_path("puma560"), path, "--method", "position",
         "--out", tmp_path / "cal.toml", "--report", report, "--holdout", "0.25",
     )  # fmt: skip
@@ -386,13 +384,6 @@ def test_holdout_keeps_configurations_out_and_scores_them(puma, tmp_path):
 
 
 # --- the command line's new options -----------------------------------------------------------
-
-
-def _cli(*args):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main([str(a) for a in args])
-    return code, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")
@@ -423,7 +414,7 @@ def position_file(tmp_path_factory, puma):
 )
 def test_bad_new_options_are_one_line_errors(position_file, option, fragment):
     tmp, path = position_file
-    code, _, err = _cli(
+    code, _, err = cli(
         "calibrate", jaxcal.bundled_robot_path("puma560"), path, "--method", "position",
         "--out", tmp / "cal.toml", "--force", *option,
     )  # fmt: skip
@@ -438,7 +429,7 @@ def test_unknown_tool_in_a_data_file_is_a_one_line_error(tmp_path, arm):
     jaxcal.save_robot(arm, robot_path)
     data = tmp_path / "data.csv"
     data.write_text("q1,q2,q3,q4,q5,q6,x,y,z,tool\n0,0,0,0,0,0,0.5,0,0.5,smr9\n")
-    code, _, err = _cli("calibrate", robot_path, data, "--method", "position", "--out",
+    code, _, err = cli("calibrate", robot_path, data, "--method", "position", "--out",
                         tmp_path / "cal.toml")  # fmt: skip
     assert code == 2 and "no tool 'smr9'" in err and len(err.splitlines()) == 1
 

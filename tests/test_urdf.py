@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from props_support import assert_user_error, cli
 
 import jaxcal
 from jaxcal import _urdf
-from jaxcal.cli import main
 
 DATA = Path(__file__).resolve().parent / "data" / "urdf"
 TOL = 1e-9
@@ -276,7 +276,7 @@ def test_slightly_tilted_tool_off_its_plane_is_refused(tmp_path, capsys):
     ]
     path = write(tmp_path, urdf_xml(joints, ["b", "l1", "tip"]))
     argv = ["import-urdf", path, "--base", "b", "--tip", "tip", "--out", tmp_path / "o.toml"]
-    code, _, err = run(argv, capsys)
+    code, _, err = cli(*argv)
     assert_user_error(code, err, "common normal", "tip link")
     # exactly parallel, or clearly tilted, is fine
     for rpy in ((0, 0, 0), (0.3, 0, 0)):
@@ -491,41 +491,25 @@ def test_reimport_of_an_export_gives_the_calibrated_robot(tmp_path):
 # ----------------------------------------------------------------------------- command line
 
 
-def run(argv, capsys):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def assert_user_error(code, err, *fragments):
-    assert code == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("jaxcal: error: ") and "Traceback" not in err
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
-
-
 def test_cli_end_to_end_calibration(tmp_path, capsys):
     """import-urdf -> simulate (a perturbed 'true' robot) -> calibrate -> export-urdf: the
     exported URDF's FK is the calibrated robot file's."""
     urdf = DATA / "ur5_robot.urdf"
     robot, data, truth = tmp_path / "ur5.toml", tmp_path / "pos.csv", tmp_path / "true.toml"
     cal, new = tmp_path / "cal.toml", tmp_path / "ur5_cal.urdf"
-    code, out, _ = run(
-        ["import-urdf", urdf, "--base", "base_link", "--tip", "tool0", "--point=0,0,0.05"]
-        + ["--angle-unit", "deg", "--out", robot],
-        capsys,
+    code, out, _ = cli(
+        *["import-urdf", urdf, "--base", "base_link", "--tip", "tool0", "--point=0,0,0.05"]
+        + ["--angle-unit", "deg", "--out", robot]
     )
     assert code == 0 and "FK check" in out
     argv = ["simulate", robot, "--method", "position", "--configs", "40", "--out", data]
-    code, _, _ = run(argv + ["--truth", truth, "--seed", "2"], capsys)
+    code, _, _ = cli(*argv + ["--truth", truth, "--seed", "2"])
     assert code == 0
-    code, _, err = run(["calibrate", robot, data, "--method", "position", "--out", cal], capsys)
+    code, _, err = cli(*["calibrate", robot, data, "--method", "position", "--out", cal])
     assert code == 0, err
     calibrated = jaxcal.load_robot(cal)
     assert calibrated.info.tables["urdf"] == jaxcal.load_robot(robot).info.tables["urdf"]
-    code, out, err = run(["export-urdf", cal, "--urdf", urdf, "--out", new], capsys)
+    code, out, err = cli(*["export-urdf", cal, "--urdf", urdf, "--out", new])
     assert code == 0, err
     assert "calibrated_tool" in out
     ref = Reference(new.read_bytes())
@@ -552,7 +536,7 @@ def test_cli_gains_are_reported_and_written(tmp_path, capsys):
         values[robot.structure.index[f"k{j}"]] = gains[f"panda_joint{j}"]
     jaxcal.save_robot(robot.with_params(values), path)
     out_path = tmp_path / "new.urdf"
-    code, out, err = run(["export-urdf", path, "--urdf", urdf, "--out", out_path], capsys)
+    code, out, err = cli(*["export-urdf", path, "--urdf", urdf, "--out", out_path])
     assert code == 0, err
     assert "panda_joint3: 0.003" in out
     yaml_text = (tmp_path / "new.gains.yaml").read_text()
@@ -566,7 +550,7 @@ def test_cli_gains_are_reported_and_written(tmp_path, capsys):
         out_path.read_bytes(), urdf.read_bytes(), nominal, geometry, "panda_link0",
         "panda_hand_tcp", "calibrated_tool",
     )  # fmt: skip
-    code, _, err = run(["export-urdf", path, "--urdf", urdf, "--out", out_path], capsys)
+    code, _, err = cli(*["export-urdf", path, "--urdf", urdf, "--out", out_path])
     assert_user_error(code, err, "already exists", "--force")
 
 
@@ -603,7 +587,7 @@ def test_cli_import_errors(tmp_path, capsys, case):
         text = zoo
     path = _bad(tmp_path, text)
     argv = ["import-urdf", path, "--base", base, "--tip", tip, "--out", tmp_path / "o.toml"]
-    code, _, err = run(argv, capsys)
+    code, _, err = cli(*argv)
     assert_user_error(code, err, fragment)
     assert not (tmp_path / "o.toml").exists()
 
@@ -611,17 +595,17 @@ def test_cli_import_errors(tmp_path, capsys, case):
 def test_cli_import_option_errors(tmp_path, capsys, zoo_urdf):
     out = tmp_path / "o.toml"
     base = ["import-urdf", zoo_urdf, "--base", "base", "--tip", "tip"]
-    code, _, err = run(base + ["--point", "1,2", "--out", out], capsys)
+    code, _, err = cli(*base + ["--point", "1,2", "--out", out])
     assert_user_error(code, err, "--point")
-    code, _, err = run(base + ["--out", zoo_urdf], capsys)
+    code, _, err = cli(*base + ["--out", zoo_urdf])
     assert_user_error(code, err, "also an input")
-    code, _, err = run(["import-urdf", tmp_path / "none.urdf", "--base", "a", "--tip", "b"]
-                       + ["--out", out], capsys)  # fmt: skip
+    code, _, err = cli(*["import-urdf", tmp_path / "none.urdf", "--base", "a", "--tip", "b"]
+                       + ["--out", out])  # fmt: skip
     assert_user_error(code, err, "not found")
     out.write_text("")
-    code, _, err = run(base + ["--out", out], capsys)
+    code, _, err = cli(*base + ["--out", out])
     assert_user_error(code, err, "already exists")
-    code, _, _ = run(base + ["--out", out, "--force"], capsys)
+    code, _, _ = cli(*base + ["--out", out, "--force"])
     assert code == 0
 
 
@@ -631,20 +615,20 @@ def test_cli_export_errors(tmp_path, capsys):
     jaxcal.save_robot(imported(*VENDORED[0]).robot, robot)
     out = tmp_path / "new.urdf"
     puma = Path(__file__).resolve().parents[1] / "configs" / "puma560.toml"
-    code, _, err = run(["export-urdf", puma, "--urdf", urdf, "--out", out], capsys)
+    code, _, err = cli(*["export-urdf", puma, "--urdf", urdf, "--out", out])
     assert_user_error(code, err, "no [urdf] table")
-    code, _, err = run(["export-urdf", robot, "--urdf", DATA / "panda.urdf", "--out", out], capsys)
+    code, _, err = cli(*["export-urdf", robot, "--urdf", DATA / "panda.urdf", "--out", out])
     assert_user_error(code, err, "no link 'base_link'")
     renamed = _bad(tmp_path, urdf.read_text().replace('"elbow_joint"', '"elbow"'), "renamed.urdf")
-    code, _, err = run(["export-urdf", robot, "--urdf", renamed, "--out", out], capsys)
+    code, _, err = cli(*["export-urdf", robot, "--urdf", renamed, "--out", out])
     assert_user_error(code, err, "does not match")
     moved = _bad(tmp_path, urdf.read_text().replace("0.0 -0.1197 0.425", "0.0 -0.1197 0.43"))
-    code, _, err = run(["export-urdf", robot, "--urdf", moved, "--out", out], capsys)
+    code, _, err = cli(*["export-urdf", robot, "--urdf", moved, "--out", out])
     assert_user_error(code, err, "not the one", "differs")
-    code, _, err = run(
-        ["export-urdf", robot, "--urdf", urdf, "--out", out, "--tool-link", "ee_link"], capsys
+    code, _, err = cli(
+        *["export-urdf", robot, "--urdf", urdf, "--out", out, "--tool-link", "ee_link"]
     )
     assert_user_error(code, err, "already has a link 'ee_link'")
-    code, _, err = run(["export-urdf", robot, "--urdf", urdf, "--out", urdf], capsys)
+    code, _, err = cli(*["export-urdf", robot, "--urdf", urdf, "--out", urdf])
     assert_user_error(code, err, "also an input")
     assert not out.exists()
