@@ -20,6 +20,15 @@ from ._calibrate import structural_identifiability as structural_identifiability
 from ._data import Dataset as Dataset
 from ._data import load_data as load_data
 from ._data import save_data as save_data
+from ._design import Design as Design
+from ._design import criterion_loss as criterion_loss
+from ._design import criterion_value as criterion_value
+from ._design import design as design
+from ._design import design_criterion as design_criterion
+from ._design import design_loss as design_loss
+from ._design import parameter_scale as parameter_scale
+from ._design import scaled_observation_matrix as scaled_observation_matrix
+from ._design import with_joints as with_joints
 from ._identifiability import Identifiability as Identifiability
 from ._identifiability import base_values as base_values
 from ._identifiability import identify_base_parameters as identify_base_parameters

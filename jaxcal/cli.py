@@ -653,9 +653,10 @@ def make_parser() -> Parser:
     p.add_argument("--force", action="store_true", help="replace existing output files")
     p.set_defaults(run=cmd_simulate)
 
-    from . import _demo, _paper, _report_cli, _sweep, _urdf_cli
+    from . import _demo, _design_cli, _paper, _report_cli, _sweep, _urdf_cli
 
     _demo.add_command(sub)
+    _design_cli.add_command(sub)
     _sweep.add_command(sub)
     _paper.add_command(sub)
     _report_cli.add_report_command(sub)
