@@ -337,20 +337,39 @@ def _tangent(v, a):
     return v - jnp.sum(v * a, axis=-1, keepdims=True) / jnp.where(a2 > 1e-24, a2, 1.0) * a
 
 
-def _onto_planes(structure, params, q, normals, offsets, low, high, tools, steps: int):
+def _into_range(q, low, high, periodic):
+    """Readings moved into the limits: clipped, except ``periodic`` joints (revolute, a range
+    of a full turn or more, no gain), which turn by whole turns into [low, low + 2 pi)."""
+    wrapped = low + jnp.mod(q - low, 2.0 * jnp.pi)
+    return jnp.where(periodic, wrapped, jnp.clip(q, low, high))
+
+
+def _periodic(robot: Robot) -> np.ndarray:
+    """Joints whose readings may turn freely: a reading and the same plus 2 pi are the same
+    pose within the range (revolute, range >= 2 pi, no gain error making q itself count)."""
+    low, high = robot.joint_bounds()
+    full = high - low >= 2.0 * np.pi - 1e-12
+    return (
+        np.asarray(robot.structure.revolute_mask, dtype=bool) & full & (not robot.structure.gains)
+    )
+
+
+def _onto_planes(structure, params, q, normals, offsets, bounds, tools, steps: int):
     """Newton steps q <- q - c(q) g / |g|^2 (c = n . P(q) - d, g = dc/dq) onto each
-    configuration's plane for the robot ``params``, within the limits: a joint at a limit
-    whose step would cross it is held there (its entry of g zeroed), and every step is
-    clipped. Returns the readings and the remaining gaps (m)."""
+    configuration's plane for the robot ``params``, within the limits ``bounds`` = (low,
+    high, periodic): a joint at a limit whose step would cross it is held there (its entry
+    of g zeroed), and every step is brought back into range (`_into_range`). Returns the
+    readings and the remaining gaps (m)."""
+    low, high, periodic = bounds
 
     def step(q, _):
         c, g = _plane_gap(structure, params, q, normals, offsets, tools)
         push = -c[:, None] * g
-        blocked = ((q <= low) & (push < 0)) | ((q >= high) & (push > 0))
+        blocked = ~periodic & (((q <= low) & (push < 0)) | ((q >= high) & (push > 0)))
         g = jnp.where(blocked, 0.0, g)
         g2 = jnp.sum(g * g, axis=-1)
         move = (c / jnp.where(g2 > 1e-24, g2, 1.0))[:, None] * g
-        return jnp.clip(q - jnp.where(g2[:, None] > 1e-24, move, 0.0), low, high), None
+        return _into_range(q - jnp.where(g2[:, None] > 1e-24, move, 0.0), low, high, periodic), None
 
     q, _ = jax.lax.scan(step, q, None, length=steps)
     return q, _plane_gap(structure, params, q, normals, offsets, tools)[0]
@@ -365,6 +384,7 @@ class _Setting:
     scale: jax.Array
     low: jax.Array
     high: jax.Array
+    periodic: jax.Array  # per joint (see `_periodic`)
     step_size: jax.Array  # per joint: a fraction of its range
     normals: jax.Array  # per configuration, its plane (planar methods), else (k, 0)
     offsets: jax.Array
@@ -435,11 +455,13 @@ def _refine_chunk(setting: _Setting, carry, total, kept, criterion, planar, n_st
         fraction = jnp.minimum(t / total, 1.0)
         size = 0.05 + 0.95 * 0.5 * (1.0 + jnp.cos(jnp.pi * fraction))
         active = t < total
-        moved = jnp.clip(q - size * setting.step_size * updates, setting.low, setting.high)
+        moved = _into_range(
+            q - size * setting.step_size * updates, setting.low, setting.high, setting.periodic
+        )
         if planar:
             moved, gap = _onto_planes(
                 structure, params, moved, setting.normals, setting.offsets,
-                setting.low, setting.high, setting.tools, _STEP_NEWTON,
+                (setting.low, setting.high, setting.periodic), setting.tools, _STEP_NEWTON,
             )  # fmt: skip
             ok = jnp.abs(gap) <= PLANE_TOL
         else:
@@ -453,9 +475,9 @@ def _refine_chunk(setting: _Setting, carry, total, kept, criterion, planar, n_st
 
 
 @partial(jax.jit, static_argnums=0, static_argnames="steps")
-def _projection(structure, params, q, normals, offsets, low, high, tools, steps):
+def _projection(structure, params, q, normals, offsets, bounds, tools, steps):
     """`_onto_planes` as one compiled call (candidate touches, and the final pull)."""
-    return _onto_planes(structure, params, q, normals, offsets, low, high, tools, steps)
+    return _onto_planes(structure, params, q, normals, offsets, bounds, tools, steps)
 
 
 # ----------------------------------------------------------------------------- design
@@ -572,20 +594,22 @@ def _touches(robot: Robot, planes: np.ndarray, n: int, rng, batch: int):
     need = np.bincount(wanted, minlength=n_planes)
     found = [[] for _ in range(n_planes)]
     labels = np.arange(batch) % n_planes
-    args = (
-        jnp.asarray(planes[labels, :3]),
-        jnp.asarray(planes[labels, 3]),
-        jnp.asarray(low),
-        jnp.asarray(high),
-        jnp.zeros(batch, dtype=jnp.int32),
-    )
+    normals, offsets = jnp.asarray(planes[labels, :3]), jnp.asarray(planes[labels, 3])
+    bounds = (jnp.asarray(low), jnp.asarray(high), jnp.asarray(_periodic(robot)))
+    tools = jnp.zeros(batch, dtype=jnp.int32)
     span = high - low
     for _ in range(_MAX_ROUNDS):
         start = rng.uniform(low + 0.02 * span, high - 0.02 * span, size=(batch, robot.n_joints))
         q, gap = _projection(
-            robot.structure, robot.params, jnp.asarray(start), args[0], args[1], args[2],
-            args[3], args[4], steps=_FINAL_NEWTON,
-        )  # fmt: skip
+            robot.structure,
+            robot.params,
+            jnp.asarray(start),
+            normals,
+            offsets,
+            bounds,
+            tools,
+            steps=_FINAL_NEWTON,
+        )
         q, gap = np.asarray(q), np.abs(np.asarray(gap))
         good = (gap <= 1e-12) & np.all(np.isfinite(q), axis=1)
         for p in range(n_planes):
@@ -760,6 +784,7 @@ def design(
         scale=jnp.asarray(scale),
         low=jnp.asarray(low),
         high=jnp.asarray(high),
+        periodic=jnp.asarray(_periodic(robot)),
         step_size=jnp.asarray(step_size * (high - low)),
         normals=jnp.asarray(plane_rows[design_labels, :3] if planar else np.zeros((k, 3))),
         offsets=jnp.asarray(plane_rows[design_labels, 3] if planar else np.zeros(k)),
@@ -879,7 +904,8 @@ def _pull_onto_planes(robot: Robot, q, fallback, setting: _Setting, batch: int):
         robot.structure, robot.params, jnp.asarray(q[pad]),
         jnp.asarray(np.asarray(setting.normals)[pad]),
         jnp.asarray(np.asarray(setting.offsets)[pad]),
-        setting.low, setting.high, jnp.zeros(batch, dtype=jnp.int32), steps=_FINAL_NEWTON,
+        (setting.low, setting.high, setting.periodic), jnp.zeros(batch, dtype=jnp.int32),
+        steps=_FINAL_NEWTON,
     )  # fmt: skip
     q_new, gap = np.array(q_new)[:k], np.abs(np.asarray(gap))[:k]
     low, high = np.asarray(setting.low), np.asarray(setting.high)
