@@ -9,12 +9,13 @@ observability literature scores a configuration set by the singular values
 sigma_1 >= ... >= sigma_b of W_s (Borm & Menq 1991; Driels & Pathre 1990; Sun & Hollerbach
 2008, who name the indices O1..O5 and compare them):
 
-* D (O1 in Sun & Hollerbach's numbering is the product of the sigma_i, equivalently):
-  log det(W_s^T W_s) = 2 sum_i log sigma_i, maximised: the volume of the confidence
-  ellipsoid shrinks. Invariant to the column scaling (it adds a constant), which makes
-  D-optimal sets good under any reasonable scale.
-* A: trace((W_s^T W_s)^-1) = sum_i sigma_i^-2, minimised: the sum of the (scaled) parameter
-  variances, the expected squared parameter error per unit noise.
+* D: log det(W_s^T W_s) = 2 sum_i log sigma_i, maximised: the volume of the confidence
+  ellipsoid shrinks (Borm & Menq's index, O1 in Sun & Hollerbach, is the geometric mean of
+  the sigma_i: the same ranking). Invariant to the column scaling (it adds a constant).
+* A: trace((W_s^T W_s)^-1) = sum_i sigma_i^-2, minimised: the sum of the scaled parameter
+  variances per unit noise, the expected squared parameter error (Sun & Hollerbach's O5,
+  1 / sum_i sigma_i^-1, is its cousin). The default: it is the precision a calibration
+  delivers, and the measure a design is judged by.
 * E (O3): sigma_b, maximised: the worst direction of the confidence ellipsoid.
 * O4: sigma_b^2 / sigma_1, maximised: the noise amplification index of Nahvi & Hollerbach
   (1996), sensitive both to the worst direction and to the conditioning.
@@ -34,15 +35,18 @@ ratios into sums, so gradient steps are scale-free.
    such update and are not smooth; they use the D pick as the start.
 2. *Refinement*: the joint readings themselves move along the constraint by gradient
    (optax's Adam), the gradient of the loss taken through `jax.jacfwd` of the residuals (the
-   exact observation matrix is differentiable in the readings). Limits are kept by clipping;
-   on the plane methods each step is followed by a few minimum-norm Newton steps back onto
-   the plane for the nominal robot that hold the joints already at a limit. A step is kept
-   per configuration only when it lands on the constraint and within the limits, and the
-   best feasible set seen is returned, so the refinement never ends worse than the
-   selection.
+   exact observation matrix is differentiable in the readings). Limits are kept by clipping
+   (a revolute joint with a full turn of range and no gain error turns instead); on the
+   plane methods each gradient is first projected on the plane's tangent space (Adam's
+   per-joint scaling of a gradient leaving the plane need not descend once pulled back),
+   and each step is followed by a few minimum-norm Newton steps back onto the plane for the
+   nominal robot that hold the joints already at a limit. A step is kept per configuration
+   only when it lands on the constraint within the limits, and the best feasible set seen
+   is returned, so the refinement never ends worse than the selection.
 
-The designed set is then polished for A (the covariance itself) when another criterion was
-asked and A is worse than after the selection: see `design`.
+What to expect (docs/design.md): on the PUMA 560, an A-optimal set of 40 is as precise as
+~2.2 x 40 random plane touches or ~1.6 x 40 random configurations of the classical method,
+within 1% of the optimum of the convex relaxation over 20,000 random candidates.
 """
 
 from __future__ import annotations
@@ -66,13 +70,17 @@ from ._robot import Robot
 from ._runtime import require_x64
 from ._sampling import _point_jacobian
 
+# Criteria of one scaled observation matrix (`criterion_value`), and those `design` takes:
+# V is A in prediction coordinates (see `prediction_transform`).
 CRITERIA = ("D", "A", "E", "O4")
-SENSE = {"D": "maximise", "A": "minimise", "E": "maximise", "O4": "maximise"}
+DESIGN_CRITERIA = CRITERIA + ("V",)
+SENSE = {"D": "maximise", "A": "minimise", "E": "maximise", "O4": "maximise", "V": "minimise"}
 DESCRIPTION = {
     "D": "log det(W_s^T W_s)",
     "A": "trace((W_s^T W_s)^-1)",
     "E": "smallest singular value of W_s",
     "O4": "noise amplification index sigma_min^2 / sigma_max",
+    "V": "trace((W^T W)^-1 M_r), M_r the mean information of a random configuration",
 }
 # Methods whose rows are independent per configuration (a configuration's rows do not depend
 # on the others' readings), which the selection's low-rank updates need; the point method's
@@ -170,14 +178,27 @@ def with_joints(problem: Problem, joints) -> Problem:
 def scaled_observation_matrix(problem: Problem, x: jax.Array, kept, scale) -> jax.Array:
     """W_s: the data rows' observation matrix over the columns ``kept`` (indices into
     ``problem.parameter_names``), each column multiplied by its expected error ``scale``
-    (one per kept column). Prior rows are left out: the design scores what the data teach."""
+    (one per kept column), or times a (b, b) matrix ``scale`` (`prediction_transform`).
+    Prior rows are left out: the design scores what the data teach."""
     kept = tuple(int(i) for i in kept)
     base = problem.restrict(kept, x)
 
     def rows(x_base):
         return problem.data_residuals(base.full(x_base))
 
-    return jax.jacfwd(rows)(base.start()) * jnp.asarray(scale)
+    w = jax.jacfwd(rows)(base.start())
+    scale = jnp.asarray(scale)
+    return w @ scale if scale.ndim == 2 else w * scale
+
+
+def prediction_transform(information) -> np.ndarray:
+    """T with trace((W^T W)^-1 M) = trace(((W T)^T (W T))^-1), for M = C C^T (Cholesky):
+    T = C^-T. With M the mean information (G^T G) of one random configuration satisfying
+    the constraint, that trace is the V (I-) optimality criterion: the mean variance of the
+    predicted measurement at a random configuration, per unit noise, i.e. the expected
+    squared held-out residual of the calibrated robot. Invariant to the column scaling."""
+    c = np.linalg.cholesky(np.asarray(information, dtype=np.float64))
+    return np.linalg.inv(c).T
 
 
 @partial(jax.jit, static_argnames=("kept", "criterion"))
@@ -191,7 +212,8 @@ def design_criterion(problem: Problem, x, kept, scale, criterion: str = "D") -> 
         problem: terms at the configurations to score (their measurements do not matter).
         x: the stacked unknowns at which W is taken (method unknowns, robot parameters).
         kept: the identifiable columns (static tuple of indices).
-        scale: the expected error of each kept parameter (`parameter_scale`).
+        scale: the expected error of each kept parameter (`parameter_scale`), or a (b, b)
+            matrix (`prediction_transform`: then "A" is the V criterion).
         criterion: "D", "A", "E" or "O4".
     """
     return criterion_value(scaled_observation_matrix(problem, x, kept, scale), criterion)
@@ -271,8 +293,10 @@ def _select(g, labels, quota, k: int, criterion: str, sweeps: int, ridge):
     criterion). ``ridge`` I regularises the information matrix while it is singular (the
     first b / r picks). Returns the chosen indices (k,) and the number of swaps made."""
     n, _, b = g.shape
-    info = jnp.einsum("nrb,nrc->nbc", g, g)
     base = ridge * jnp.eye(b, dtype=g.dtype)
+
+    def info(rows):  # G^T G of one candidate's rows (r, b), or of several (k, r, b)
+        return jnp.einsum("...rb,...rc->bc", rows, rows)
 
     def greedy(i, carry):
         chosen, taken, counts, m = carry
@@ -283,7 +307,7 @@ def _select(g, labels, quota, k: int, criterion: str, sweeps: int, ridge):
             chosen.at[i].set(pick),
             taken.at[pick].set(True),
             counts.at[labels[pick]].add(jnp.int32(1)),
-            m + info[pick],
+            m + info(g[pick]),
         )
 
     chosen = jnp.zeros(k, dtype=jnp.int32)
@@ -296,7 +320,7 @@ def _select(g, labels, quota, k: int, criterion: str, sweeps: int, ridge):
         slot = step % k
         current = chosen[slot]
         # Recomputed from the chosen set rather than downdated: no drift over many swaps.
-        without = base + jnp.sum(info[chosen], axis=0) - info[current]
+        without = base + info(g[chosen]) - info(g[current])
         allowed = ((~taken) | (jnp.arange(n) == current)) & (labels == labels[current])
         score = jnp.where(allowed, _gains(without, g, criterion), -jnp.inf)
         pick = jnp.argmax(score).astype(jnp.int32)
@@ -307,7 +331,7 @@ def _select(g, labels, quota, k: int, criterion: str, sweeps: int, ridge):
         return (
             chosen.at[slot].set(pick),
             taken,
-            without + info[pick],
+            without + info(g[pick]),
             swaps + swap.astype(jnp.int32),
         )
 
@@ -666,7 +690,8 @@ def design(
         context: the planes (plane methods: required, the approximate plane for
             plane-unknown; several planes share the K touches evenly).
         criterion: "A" (default: the trace of the covariance, what a calibration's
-            precision is), "D", "E" or "O4".
+            precision is), "D", "E", "O4", or "V" (the mean prediction variance at random
+            configurations satisfying the constraint: the expected held-out error).
         n_candidates: the random pool (default max(500, 25 K)).
         seed: seeds the pool and the random baseline.
         steps: gradient steps (0: selection only).
@@ -684,7 +709,10 @@ def design(
     from ._progress import progress
 
     require_x64("design")
-    _check_criterion(criterion)
+    if criterion not in DESIGN_CRITERIA:
+        raise ValueError(
+            f"unknown design criterion {criterion!r}; use one of {', '.join(DESIGN_CRITERIA)}"
+        )
     spec = get_method(method)
     if spec.name not in DESIGN_METHODS:
         raise ValueError(
@@ -753,14 +781,18 @@ def design(
     scale = parameter_scale(problem_all, kept, prior, robot)
     g_all = (w_all[:, list(kept)] * scale).reshape(n_all, rows, b)
     g, labels = g_all[:n_pool], labels_all[:n_pool]
+    # V: A in prediction coordinates, M_r from the pool (random, constraint-satisfying).
+    transform = prediction_transform(np.einsum("nrb,nrc->bc", g, g) / n_pool)
+    inner = "A" if criterion == "V" else criterion
+    g_opt = g @ transform if criterion == "V" else g
     t_pool = time.perf_counter()
 
     n_labels = template.n_labels
     quota = np.array([k // n_labels + (p < k % n_labels) for p in range(n_labels)], np.int32)
-    pick_criterion = "A" if criterion == "A" else "D"
-    ridge = 1e-6 * float(np.einsum("nrb,nrb->", g, g)) / (n_pool * b)
+    pick_criterion = "A" if inner == "A" else "D"
+    ridge = 1e-6 * float(np.einsum("nrb,nrb->", g_opt, g_opt)) / (n_pool * b)
     chosen, swaps = _select(
-        jnp.asarray(g), jnp.asarray(labels, dtype=jnp.int32), jnp.asarray(quota), k,
+        jnp.asarray(g_opt), jnp.asarray(labels, dtype=jnp.int32), jnp.asarray(quota), k,
         pick_criterion, sweeps, ridge,
     )  # fmt: skip
     chosen = np.asarray(chosen)
@@ -781,7 +813,7 @@ def design(
     setting = _Setting(
         problem=Problem(robot.structure, (term0,)),
         x=jnp.asarray(x0),
-        scale=jnp.asarray(scale),
+        scale=jnp.asarray(np.diag(scale) @ transform if criterion == "V" else scale),
         low=jnp.asarray(low),
         high=jnp.asarray(high),
         periodic=jnp.asarray(_periodic(robot)),
@@ -802,9 +834,7 @@ def design(
     with progress(steps, f"design {method} ({criterion})", quiet, unit="steps") as bar:
         while done < steps:
             # Always _CHUNK steps (one compiled program); steps past ``steps`` do not move.
-            carry, _, _ = _refine_chunk(
-                setting, carry, float(steps), kept, criterion, planar, _CHUNK
-            )
+            carry, _, _ = _refine_chunk(setting, carry, float(steps), kept, inner, planar, _CHUNK)
             n = min(_CHUNK, steps - done)
             done += n
             bar.update(n)
@@ -816,8 +846,11 @@ def design(
     w_design = _design_rows(problem_all, everything, refined, design_labels, x0, kept, rows)
     w_design = w_design * scale
     w_pool = g[chosen].reshape(-1, b)
-    loss_refined = host_value(w_design, criterion)
-    selected = host_value(w_pool, criterion)
+
+    def score(w, name):
+        return host_value(w @ transform, "A") if name == "V" else host_value(w, name)
+
+    loss_refined, selected = score(w_design, criterion), score(w_pool, criterion)
     if not better(loss_refined, selected, criterion) and loss_refined != selected:
         refined, w_design = q0, w_pool  # never worse than the selection
     max_gap = _max_gap(robot, setting, refined) if planar else None
@@ -831,11 +864,11 @@ def design(
             offset += m * k
     scores = {
         name: {
-            "design": host_value(w_design, name),
-            "selection": host_value(w_pool, name),
-            "random": float(np.median([host_value(w, name) for w in random_sets[1]])),
+            "design": score(w_design, name),
+            "selection": score(w_pool, name),
+            "random": float(np.median([score(w, name) for w in random_sets[1]])),
         }
-        for name in CRITERIA
+        for name in DESIGN_CRITERIA
     }
     trace = {"design": scores["A"]["design"]}
     for m in (1, 2, 3):

@@ -17,7 +17,7 @@ DESIGN_NOTE = "a measurement design: joint readings to measure, no measurements 
 
 
 def add_command(sub) -> None:
-    from ._design import CRITERIA, DEFAULT_CRITERION, DEFAULT_STEPS, DESIGN_METHODS
+    from ._design import DEFAULT_CRITERION, DEFAULT_STEPS, DESIGN_CRITERIA, DESIGN_METHODS
 
     p = sub.add_parser(
         "design", help="measurement configurations that make the calibration most precise"
@@ -35,10 +35,11 @@ def add_command(sub) -> None:
     )
     p.add_argument(
         "--criterion",
-        choices=CRITERIA,
+        choices=DESIGN_CRITERIA,
         default=DEFAULT_CRITERION,
         help="A: trace of the covariance (default), D: log-determinant, E: smallest "
-        "singular value, O4: noise amplification index",
+        "singular value, O4: noise amplification index, V: mean prediction variance at "
+        "random configurations (the expected held-out error)",
     )
     p.add_argument(
         "--candidates", type=int, help="random candidate configurations (default max(500, 25 K))"
@@ -99,10 +100,10 @@ def run(args) -> int:
     check_outputs([args.robot], [args.out], args.force)
     if not 1 <= args.configs <= 100_000:
         raise UsageError(f"--configs {args.configs}: give a number of configurations, 1 to 100000")
-    if args.candidates is not None and not args.configs < args.candidates <= 1_000_000:
+    if args.candidates is not None and not args.configs < args.candidates <= 200_000:
         raise UsageError(
             f"--candidates {args.candidates}: give more candidates than --configs "
-            f"({args.configs}), at most 1000000"
+            f"({args.configs}), at most 200000"
         )
     if not 0 <= args.steps <= 100_000:
         raise UsageError(f"--steps {args.steps}: give 0 to 100000 gradient steps")

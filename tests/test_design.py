@@ -90,6 +90,21 @@ def test_criteria_match_numpy():
         _design.criterion_value(jnp.asarray(w), "G")
 
 
+def test_prediction_transform_turns_a_into_v():
+    """trace((W^T W)^-1 M) is the A criterion of W T, T = prediction_transform(M)."""
+    rng = np.random.default_rng(4)
+    w = rng.normal(size=(40, 6))
+    g = rng.normal(size=(500, 3, 6)) * np.array([1.0, 0.3, 2.0, 1.0, 0.5, 1.2])
+    m_r = np.einsum("nrb,nrc->bc", g, g) / 500
+    expected = np.trace(np.linalg.solve(w.T @ w, m_r))
+    t = _design.prediction_transform(m_r)
+    assert np.isclose(float(_design.criterion_value(jnp.asarray(w @ t), "A")), expected)
+    # Invariant to the column scaling (a diagonal change of units).
+    s = np.diag([1e-3, 2.0, 0.5, 1.0, 3.0, 1e-2])
+    ts = _design.prediction_transform(s @ m_r @ s)
+    assert np.isclose(_design.host_value(w @ s @ ts, "A"), expected)
+
+
 def _position_problem(robot, n=10, seed=1):
     rng = np.random.default_rng(seed)
     template = get_method("position").template_term(robot, Context(), rng)
@@ -178,10 +193,10 @@ def test_plane_design_on_the_planes_within_limits_and_better_than_random(arm, pl
 
 
 def test_position_design_within_limits_and_better_than_random(arm):
-    for criterion in ("D", "O4"):
+    for criterion in ("D", "O4", "V"):
         result = jaxcal.design(arm, "position", K, criterion=criterion, **FAST)
         assert _within(arm, result.joints)
-        assert result.value > result.random_value  # D, O4: larger is better
+        assert _design.better(result.value, result.random_value, criterion)
         assert result.plane_ids is None and result.max_gap is None
         doc = result.to_json()
         for key in ("criterion", "value", "random_value", "pool_value", "n_iterations"):
