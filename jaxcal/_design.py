@@ -97,6 +97,10 @@ PLANE_TOL = 1e-10
 _STEP_NEWTON = 4  # Newton steps back onto the plane after each gradient step
 _FINAL_NEWTON = 30  # and at the end (quadratic convergence: far more than enough)
 _CHUNK = 25  # gradient steps per compiled call (the progress bar moves between calls)
+# The A finish of D, E and O4 designs keeps this share of the criterion reached (D: of the
+# geometric mean eigenvalue of W_s^T W_s), as the penalty's bound on its log-form loss.
+FINISH_EFFICIENCY = 0.9
+_PENALTY = 1e4
 
 
 # ----------------------------------------------------------------------------- criteria
@@ -413,6 +417,7 @@ class _Setting:
     normals: jax.Array  # per configuration, its plane (planar methods), else (k, 0)
     offsets: jax.Array
     tools: jax.Array
+    bound: float = 0.0  # the A finish: the requested criterion's loss may not pass this
 
 
 jax.tree_util.register_dataclass(
@@ -428,8 +433,23 @@ def _w_of(setting: _Setting, q, kept):
     )
 
 
+def _stage_loss(w, criterion, bound):
+    """The loss a refinement minimises: a criterion's (`criterion_loss`), or for the A
+    finish, ``("A", c)``, log A plus a stiff penalty once c's loss passes ``bound``."""
+    if isinstance(criterion, str):
+        return criterion_loss(w, criterion)
+    return criterion_loss(w, "A") + _PENALTY * _excess(w, criterion, bound) ** 2
+
+
+def _excess(w, criterion, bound):
+    """How far the A finish's kept criterion is past its bound (0: within; plain: 0)."""
+    if isinstance(criterion, str):
+        return jnp.zeros((), w.dtype)
+    return jnp.maximum(criterion_loss(w, criterion[1]) - bound, 0.0)
+
+
 def _loss_of(setting: _Setting, q, kept, criterion):
-    return criterion_loss(_w_of(setting, q, kept), criterion)
+    return _stage_loss(_w_of(setting, q, kept), criterion, setting.bound)
 
 
 def _loss_and_gradient(setting: _Setting, q, kept, criterion):
@@ -440,8 +460,11 @@ def _loss_and_gradient(setting: _Setting, q, kept, criterion):
     the gradient of reverse-over-forward `jax.grad` to 1e-16, at half its compile time."""
     n_configs, n_joints = q.shape
     w = _w_of(setting, q, kept)
-    loss, pullback = jax.vjp(lambda w: criterion_loss(w, criterion), w)
+    loss, pullback = jax.vjp(lambda w: _stage_loss(w, criterion, setting.bound), w)
     (dl_dw,) = pullback(jnp.ones_like(loss))
+    # Only readings within the finish's bound count as the best seen (not a penalised
+    # point just past it).
+    loss = jnp.where(_excess(w, criterion, setting.bound) > 0, jnp.inf, loss)
     directions = jnp.broadcast_to(
         jnp.eye(n_joints, dtype=q.dtype)[:, None, :], (n_joints,) + q.shape
     )
@@ -538,6 +561,8 @@ class Design:
         n_candidates, swaps (exchange swaps), n_iterations (gradient steps), max_gap (the
             largest distance of a touch to its plane for the nominal robot, m; None off the
             plane methods), seconds: {"candidates", "selection", "refinement", "total"}.
+        a_finish: for D, E and O4 designs, the A finish: {"efficiency", "accepted",
+            "value_before", "trace_covariance_before"} (None when it did not run).
     """
 
     method: str
@@ -557,6 +582,7 @@ class Design:
     n_iterations: int
     max_gap: float | None
     seconds: dict
+    a_finish: dict | None = None
 
     @property
     def n_configs(self) -> int:
@@ -583,6 +609,7 @@ class Design:
             "max_plane_gap": self.max_gap,
             "planes": [p.to_json(i, True) for i, p in sorted(self.planes.items())],
             "seconds": self.seconds,
+            "a_finish": self.a_finish,
         }
 
 
@@ -677,6 +704,7 @@ def design(
     sweeps: int = 4,
     prior: PriorSpec | None = None,
     step_size: float = 0.02,
+    a_finish: bool = True,
     quiet: bool = True,
 ) -> Design:
     """Design ``n_configs`` measurement configurations for ``method`` on the nominal
@@ -699,6 +727,8 @@ def design(
         prior: expected parameter errors for the column scaling (merged over the robot
             file's ``[prior]``); default `REFERENCE_SCALE`.
         step_size: the largest gradient move per step, as a fraction of each joint's range.
+        a_finish: for D, E and O4, finish by lowering the trace of the covariance (A) while
+            keeping `FINISH_EFFICIENCY` of the criterion reached (False: the criterion alone).
         quiet: no progress bar (it shows only on a terminal anyway).
     Raises:
         ValueError: an unsupported method, a missing or unreachable plane, too few
@@ -706,7 +736,6 @@ def design(
     """
     from ._identifiability import identify_base_parameters
     from ._observation import observation_matrix
-    from ._progress import progress
 
     require_x64("design")
     if criterion not in DESIGN_CRITERIA:
@@ -822,37 +851,47 @@ def design(
         offsets=jnp.asarray(plane_rows[design_labels, 3] if planar else np.zeros(k)),
         tools=jnp.zeros(k, dtype=jnp.int32),
     )
-    q = jnp.asarray(q0)
-    carry = (
-        q,
-        optax.scale_by_adam().init(q),
-        jnp.zeros((), jnp.float64),
-        q,
-        jnp.full((), jnp.inf, jnp.float64),
-    )
-    done = 0
-    with progress(steps, f"design {method} ({criterion})", quiet, unit="steps") as bar:
-        while done < steps:
-            # Always _CHUNK steps (one compiled program); steps past ``steps`` do not move.
-            carry, _, _ = _refine_chunk(setting, carry, float(steps), kept, inner, planar, _CHUNK)
-            n = min(_CHUNK, steps - done)
-            done += n
-            bar.update(n)
-    refined = np.clip(np.asarray(carry[3]) if steps else q0, low, high)
+    label = f"design {method} ({criterion})"
+    refined = _refine(setting, q0, steps, kept, inner, planar, label, quiet)
     if planar:
         refined = _pull_onto_planes(robot, refined, q0, setting, batch)
 
     # Scores on the host, W from the pool's compiled program (the design in its first rows).
-    w_design = _design_rows(problem_all, everything, refined, design_labels, x0, kept, rows)
-    w_design = w_design * scale
-    w_pool = g[chosen].reshape(-1, b)
+    def rows_at(q):
+        return _design_rows(problem_all, everything, q, design_labels, x0, kept, rows) * scale
 
     def score(w, name):
         return host_value(w @ transform, "A") if name == "V" else host_value(w, name)
 
+    w_design, w_pool = rows_at(refined), g[chosen].reshape(-1, b)
     loss_refined, selected = score(w_design, criterion), score(w_pool, criterion)
     if not better(loss_refined, selected, criterion) and loss_refined != selected:
         refined, w_design = q0, w_pool  # never worse than the selection
+    finish = None
+    if a_finish and criterion in ("D", "E", "O4") and steps:
+        # The A finish: a D-, E- or O4-optimal set can leave a few parameters poorly
+        # determined (it trades them for the volume or the worst direction); lower the trace
+        # of the covariance while keeping FINISH_EFFICIENCY of the criterion reached.
+        reached = float(criterion_loss(jnp.asarray(w_design), criterion))
+        bound = reached - math.log(FINISH_EFFICIENCY)
+        polish = dataclasses.replace(setting, bound=bound)
+        label = f"design {method} (A finish)"
+        q_finish = _refine(polish, refined, steps, kept, ("A", criterion), planar, label, quiet)
+        if planar:
+            q_finish = _pull_onto_planes(robot, q_finish, refined, setting, batch)
+        w_finish = rows_at(q_finish)
+        kept_loss = float(criterion_loss(jnp.asarray(w_finish), criterion))
+        accepted = kept_loss <= bound + 1e-9 and host_value(w_finish, "A") < host_value(
+            w_design, "A"
+        )
+        finish = {
+            "efficiency": FINISH_EFFICIENCY,
+            "accepted": bool(accepted),
+            "value_before": score(w_design, criterion),
+            "trace_covariance_before": host_value(w_design, "A"),
+        }
+        if accepted:
+            refined, w_design = q_finish, w_finish
     max_gap = _max_gap(robot, setting, refined) if planar else None
     t_refine = time.perf_counter()
 
@@ -893,6 +932,7 @@ def design(
         swaps=int(swaps),
         n_iterations=steps,
         max_gap=max_gap,
+        a_finish=finish,
         seconds={
             "candidates": t_pool - started,
             "selection": t_select - t_pool,
@@ -900,6 +940,33 @@ def design(
             "total": time.perf_counter() - started,
         },
     )
+
+
+def _refine(setting: _Setting, q0, steps: int, kept, criterion, planar: bool, label, quiet):
+    """``steps`` gradient steps from ``q0`` (`_refine_chunk` in chunks, a progress bar
+    between them); the best feasible readings seen, within the limits."""
+    from ._progress import progress
+
+    q = jnp.asarray(q0)
+    carry = (
+        q,
+        optax.scale_by_adam().init(q),
+        jnp.zeros((), jnp.float64),
+        q,
+        jnp.full((), jnp.inf, jnp.float64),
+    )
+    done = 0
+    with progress(steps, label, quiet, unit="steps") as bar:
+        while done < steps:
+            # Always _CHUNK steps (one compiled program); steps past ``steps`` do not move.
+            carry, _, _ = _refine_chunk(
+                setting, carry, float(steps), kept, criterion, planar, _CHUNK
+            )
+            n = min(_CHUNK, steps - done)
+            done += n
+            bar.update(n)
+    best = np.asarray(carry[3]) if steps else np.asarray(q0)
+    return np.clip(best, np.asarray(setting.low), np.asarray(setting.high))
 
 
 def _design_rows(problem_all, everything, q, design_labels, x0, kept, rows):

@@ -193,10 +193,17 @@ def test_plane_design_on_the_planes_within_limits_and_better_than_random(arm, pl
 
 
 def test_position_design_within_limits_and_better_than_random(arm):
-    for criterion in ("D", "O4", "V"):
-        result = jaxcal.design(arm, "position", K, criterion=criterion, **FAST)
+    for criterion, finish in (("D", True), ("O4", False), ("V", False)):
+        result = jaxcal.design(arm, "position", K, criterion=criterion, a_finish=finish, **FAST)
         assert _within(arm, result.joints)
         assert _design.better(result.value, result.random_value, criterion)
+        if finish:  # the A finish kept 90% of D per parameter and did not raise A
+            before = result.a_finish
+            b = len(result.identifiable)
+            assert result.value >= before["value_before"] + b * np.log(0.9) - 1e-9
+            assert result.trace_covariance["design"] <= before["trace_covariance_before"]
+        else:
+            assert result.a_finish is None
         assert result.plane_ids is None and result.max_gap is None
         doc = result.to_json()
         for key in ("criterion", "value", "random_value", "pool_value", "n_iterations"):
