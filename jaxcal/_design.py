@@ -98,7 +98,8 @@ _STEP_NEWTON = 4  # Newton steps back onto the plane after each gradient step
 _FINAL_NEWTON = 30  # and at the end (quadratic convergence: far more than enough)
 _CHUNK = 25  # gradient steps per compiled call (the progress bar moves between calls)
 # The A finish of D, E and O4 designs keeps this share of the criterion reached (D: of the
-# geometric mean eigenvalue of W_s^T W_s), as the penalty's bound on its log-form loss.
+# geometric mean eigenvalue of W_s^T W_s), and at least the selection's value, as the
+# penalty's bound on its log-form loss.
 FINISH_EFFICIENCY = 0.9
 _PENALTY = 1e4
 
@@ -728,7 +729,8 @@ def design(
             file's ``[prior]``); default `REFERENCE_SCALE`.
         step_size: the largest gradient move per step, as a fraction of each joint's range.
         a_finish: for D, E and O4, finish by lowering the trace of the covariance (A) while
-            keeping `FINISH_EFFICIENCY` of the criterion reached (False: the criterion alone).
+            keeping `FINISH_EFFICIENCY` of the criterion reached and at least the selection
+            stage's value (False: the criterion alone).
         quiet: no progress bar (it shows only on a terminal anyway).
     Raises:
         ValueError: an unsupported method, a missing or unreachable plane, too few
@@ -872,8 +874,10 @@ def design(
         # The A finish: a D-, E- or O4-optimal set can leave a few parameters poorly
         # determined (it trades them for the volume or the worst direction); lower the trace
         # of the covariance while keeping FINISH_EFFICIENCY of the criterion reached.
+        # ... and never below the selection stage's value (the classical baseline).
         reached = float(criterion_loss(jnp.asarray(w_design), criterion))
-        bound = reached - math.log(FINISH_EFFICIENCY)
+        selection = float(criterion_loss(jnp.asarray(w_pool), criterion))
+        bound = min(reached - math.log(FINISH_EFFICIENCY), max(selection, reached))
         polish = dataclasses.replace(setting, bound=bound)
         label = f"design {method} (A finish)"
         q_finish = _refine(polish, refined, steps, kept, ("A", criterion), planar, label, quiet)
