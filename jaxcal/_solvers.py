@@ -4,9 +4,11 @@ Both solve min_x 0.5 |r(x)|^2 by repeatedly linearising r (the differential mode
 eq. (3), iterated as the paper prescribes for large errors). Gauss-Newton takes the least-squares
 step of the linear model; Levenberg-Marquardt damps it, min |J s + r|^2 + lambda |D s|^2, and
 adapts lambda by the ratio of actual to predicted decrease (Nielsen's update). Columns are
-scaled by their norms D at the start (Marquardt's scaling), and the damped system [J D^-1;
-sqrt(lambda) I] is solved by QR rather than by forming J^T J, which would square its condition
-number.
+scaled by their norms D at the start (Marquardt's scaling). The damped step solves the normal
+equations (D^-1 J^T J D^-1 + lambda I) s = -D^-1 J^T r by Cholesky when their condition number
+is at most 1 / sqrt(eps) (an exact 1-norm condition number from the factor), and otherwise the
+stacked system [J D^-1; sqrt(lambda) I] by QR, which does not square the condition number: one
+pass over J per evaluation instead of a QR of the m x b stack (see `_damped_step`).
 
 Every tolerance is a traced value (`SolverOptions` is a pytree), so sweeping them does not
 recompile; the loop state is a pytree of arrays with no host synchronisation, so the whole solve
@@ -21,6 +23,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 RUNNING, CONVERGED, STALLED, DIVERGED, MAX_ITERATIONS = 0, 1, 2, 3, 4
 STATUS_NAMES = {
@@ -77,7 +80,9 @@ class Solution:
     """What a solve returns (a pytree: vmapped solves give batched fields).
 
     x: final estimate; residuals, jacobian: at x; status: one of the status codes;
-    iterations; cost_initial, cost: 0.5 |r|^2 at the start and at x; scale: column norms used.
+    iterations; cost_initial, cost: 0.5 |r|^2 at the start and at x; scale: column norms used;
+    cholesky_steps: how many of the steps were solved by the normal equations (the others by
+    QR, see `_damped_step`).
     """
 
     x: jax.Array
@@ -88,6 +93,7 @@ class Solution:
     cost_initial: jax.Array
     cost: jax.Array
     scale: jax.Array
+    cholesky_steps: jax.Array
 
     def tree_flatten(self):
         return tuple(getattr(self, f.name) for f in dataclasses.fields(self)), None
@@ -108,8 +114,8 @@ def _evaluate(fn, x, args):
     return residuals, jacobian
 
 
-def _damped_step(jacobian, residuals, scale, damping):
-    """Solve min |J D^-1 s + r|^2 + damping |s|^2 by QR; return dx = D^-1 s and J dx."""
+def _qr_step(jacobian, residuals, scale, damping):
+    """Solve min |J D^-1 s + r|^2 + damping |s|^2 by QR; return s (the scaled step)."""
     scaled = jacobian / scale
     n = scaled.shape[1]
     stacked = jnp.concatenate([scaled, jnp.sqrt(damping) * jnp.eye(n, dtype=scaled.dtype)])
@@ -123,8 +129,50 @@ def _damped_step(jacobian, residuals, scale, damping):
     diag = jnp.diagonal(r)
     tiny = jnp.finfo(r.dtype).eps * jnp.max(jnp.abs(diag))
     r = r + jnp.diag(jnp.where(jnp.abs(diag) < tiny, tiny, 0.0))
-    step_scaled = jax.scipy.linalg.solve_triangular(r, qt_rhs, lower=False)
-    return step_scaled / scale, step_scaled
+    return jax.scipy.linalg.solve_triangular(r, qt_rhs, lower=False)
+
+
+def normal_equations_limit(dtype=jnp.float64) -> float:
+    """The largest 1-norm condition number of the damped normal matrix for which a step is
+    taken by Cholesky: 1 / sqrt(eps) (6.7e7 in float64). The step's relative error is then at
+    most about eps * cond = sqrt(eps) (1.5e-8), while the fixed point, where the gradient
+    D^-1 J^T r vanishes, does not depend on how the steps are solved."""
+    return float(1.0 / np.sqrt(np.finfo(dtype).eps))
+
+
+def _damped_step(jacobian, residuals, normal, gradient, scale, damping):
+    """The scaled step s of min |J D^-1 s + r|^2 + damping |s|^2, and whether it came from
+    the normal equations.
+
+    ``normal`` = J^T J and ``gradient`` = J^T r (unscaled). The normal equations
+    (D^-1 J^T J D^-1 + damping I) s = -D^-1 J^T r are solved by Cholesky when their 1-norm
+    condition number, computed exactly from the factor (|A|_1 |L^-T L^-1|_1), is at most
+    `normal_equations_limit`; otherwise (or when the factor fails: a rank-deficient
+    Gauss-Newton system) by QR of the stacked system [J D^-1; sqrt(damping) I], which does not
+    square the condition number. Why: forming J^T J costs one pass over J (a matrix product)
+    and leaves a b x b problem, where the QR of the m x b stack costs several passes. Measured
+    on the solve alone (PUMA 560, N = 10,000, the same run): position 1.37 -> 0.98 s, plane
+    (method 1) 0.36 -> 0.23 s, same iterates to 1e-12 (a loaded machine: compare the ratios;
+    docs/performance.md has the calibrate rows).
+    """
+    n = normal.shape[0]
+    eye = jnp.eye(n, dtype=normal.dtype)
+    a = normal / jnp.outer(scale, scale) + damping * eye
+    g = gradient / scale
+    chol = jnp.linalg.cholesky(a)
+    l_inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
+    a_inv = l_inv.T @ l_inv
+    condition = jnp.max(jnp.sum(jnp.abs(a), axis=0)) * jnp.max(jnp.sum(jnp.abs(a_inv), axis=0))
+    by_cholesky = jnp.isfinite(condition) & (condition <= normal_equations_limit(a.dtype))
+
+    def cholesky_step(_):
+        return -jax.scipy.linalg.cho_solve((chol, True), g)
+
+    def qr_step(_):
+        return _qr_step(jacobian, residuals, scale, damping)
+
+    step = jax.lax.cond(by_cholesky, cholesky_step, qr_step, None)
+    return step, by_cholesky
 
 
 def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
@@ -140,6 +188,8 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         trial=x0,
         r=jnp.zeros(m, dtype),
         j=jnp.zeros((m, b), dtype),
+        normal=jnp.zeros((b, b), dtype),
+        gradient=jnp.zeros(b, dtype),
         cost=jnp.asarray(jnp.inf, dtype),
         cost_initial=jnp.asarray(jnp.inf, dtype),
         predicted=zero,
@@ -150,6 +200,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         iteration=jnp.asarray(-1),
         status=jnp.asarray(RUNNING),
         not_falling=jnp.asarray(0),
+        cholesky_steps=jnp.asarray(0),
     )
 
     def cond(state):
@@ -159,7 +210,15 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         first = state["iteration"] < 0
         r_new, j_new = _evaluate(fn, state["trial"], args)
         cost_new = 0.5 * jnp.sum(r_new**2)
-        finite = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(j_new))
+        # J^T J and J^T r: the one pass over J the step needs; the finiteness check and the
+        # column norms come from them (a non-finite entry of J makes its diagonal non-finite).
+        normal_new = j_new.T @ j_new
+        gradient_new = j_new.T @ r_new
+        finite = (
+            jnp.isfinite(cost_new)
+            & jnp.all(jnp.isfinite(normal_new))
+            & jnp.all(jnp.isfinite(gradient_new))
+        )
         cost_new = jnp.where(finite, cost_new, jnp.inf)
         cost = state["cost"]
         actual = jnp.where(first, 0.0, cost - cost_new)
@@ -186,8 +245,10 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         x = pick(state["trial"], state["x"])
         r = pick(r_new, state["r"])
         j = pick(j_new, state["j"])
+        normal = pick(normal_new, state["normal"])
+        gradient = pick(gradient_new, state["gradient"])
         cost_kept = pick(cost_new, cost)
-        norms = jnp.sqrt(jnp.sum(j_new**2, axis=0))
+        norms = jnp.sqrt(jnp.diagonal(normal_new))
         scale = jnp.where(first, jnp.where(norms > 0, norms, 1.0), state["scale"])
         cost_initial = jnp.where(first, cost_new, state["cost_initial"])
         iteration = state["iteration"] + 1
@@ -224,13 +285,18 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         later = status == RUNNING
         status = jnp.where(later & (iteration >= options.max_iterations), MAX_ITERATIONS, status)
 
-        dx, step_scaled = _damped_step(j, r, scale, damping)
-        predicted_next = cost_kept - 0.5 * jnp.sum((r + j @ dx) ** 2)
+        step_scaled, by_cholesky = _damped_step(j, r, normal, gradient, scale, damping)
+        dx = step_scaled / scale
+        # The linear model's decrease, 0.5 |r|^2 - 0.5 |r + J dx|^2, from the normal matrix
+        # (no pass over J; and no cancellation between two nearly equal costs).
+        predicted_next = -(gradient @ dx + 0.5 * dx @ (normal @ dx))
         return dict(
             x=x,
             trial=x + dx,
             r=r,
             j=j,
+            normal=normal,
+            gradient=gradient,
             cost=cost_kept,
             cost_initial=cost_initial,
             predicted=predicted_next,
@@ -241,6 +307,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
             iteration=iteration,
             status=status,
             not_falling=not_falling,
+            cholesky_steps=state["cholesky_steps"] + (by_cholesky & (status == RUNNING)),
         )
 
     final = jax.lax.while_loop(cond, body, state0)
@@ -253,6 +320,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         cost_initial=final["cost_initial"],
         cost=final["cost"],
         scale=final["scale"],
+        cholesky_steps=final["cholesky_steps"],
     )
 
 
