@@ -16,8 +16,11 @@ which XLA's CPU backend runs an order of magnitude slower under `jacfwd`).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 from ._robot import Robot, RobotStructure
 
@@ -158,12 +161,21 @@ def _stored(x: jax.Array) -> jax.Array:
     return jnp.tensordot(jnp.eye(x.shape[0], dtype=x.dtype), x, axes=1)
 
 
-def _rotation_trig(factors) -> list:
+def stored_rows(rows) -> list:
+    """Batch arrays of one shape computed once and stored (`_stored` on their stack)."""
+    stacked = _stored(jnp.stack(rows))
+    return [stacked[i] for i in range(len(rows))]
+
+
+def _rotation_trig(factors, store_scalars: bool = False) -> list:
     """(cos, sin) of every rotation factor's angle, in factor order (None for translations).
 
     A joint angle theta + (1 + k) q is split by angle addition into the readings' own
     cos q, sin q (computed once for the batch, see `_stored`) and the phase theta + k q
     (a scalar without gains): cos(q + phase) = cos q cos phase - sin q sin phase.
+    ``store_scalars``: the cos and sin of the scalar angles also pass through `_stored`, so
+    that per-configuration loops read them instead of each recomputing ~30 of them per
+    entry (what XLA's CPU fusion did in the pose W's columns: measured, see `frame_axes`).
     """
     joint_slots = [
         i for i, f in enumerate(factors) if f[0] == "rot" and len(f) > 3 and f[3] is not None
@@ -172,17 +184,42 @@ def _rotation_trig(factors) -> list:
         (jnp.cos(f[2]), jnp.sin(f[2])) if f[0] == "rot" and i not in joint_slots else None
         for i, f in enumerate(factors)
     ]
+    phases = {}
+    for i in joint_slots:
+        _, rate, offset, reading = factors[i][3]
+        phase = offset if isinstance(rate, float) else offset + (rate - 1.0) * reading
+        phases[i] = (jnp.cos(phase), jnp.sin(phase))
+    if store_scalars:
+        trig, phases = _store_scalar_pairs(trig, phases)
     if not joint_slots:
         return trig
     readings = jnp.stack([factors[i][3][3] for i in joint_slots])
     m = len(joint_slots)
     stored = _stored(jnp.concatenate([jnp.cos(readings), jnp.sin(readings)]))
     for a, i in enumerate(joint_slots):
-        _, rate, offset, reading = factors[i][3]
-        phase = offset if isinstance(rate, float) else offset + (rate - 1.0) * reading
-        cos_q, sin_q, cos_p, sin_p = stored[a], stored[m + a], jnp.cos(phase), jnp.sin(phase)
+        cos_q, sin_q = stored[a], stored[m + a]
+        cos_p, sin_p = phases[i]
         trig[i] = (cos_q * cos_p - sin_q * sin_p, sin_q * cos_p + cos_q * sin_p)
     return trig
+
+
+def _store_scalar_pairs(trig, phases):
+    """The 0-d (cos, sin) pairs of ``trig`` (a list) and ``phases`` (a dict) through one
+    `_stored` product; per-configuration pairs are left as they are."""
+    pairs = [(("t", i), cs) for i, cs in enumerate(trig) if cs is not None]
+    pairs += [(("p", i), cs) for i, cs in phases.items()]
+    scalar = [(key, cs) for key, cs in pairs if jnp.ndim(cs[0]) == 0]
+    if not scalar:
+        return trig, phases
+    stored = _stored(jnp.stack([v for _, cs in scalar for v in cs]))
+    trig, phases = list(trig), dict(phases)
+    for n, ((where, i), _) in enumerate(scalar):
+        pair = (stored[2 * n], stored[2 * n + 1])
+        if where == "t":
+            trig[i] = pair
+        else:
+            phases[i] = pair
+    return trig, phases
 
 
 def point_and_joint_jacobian(structure: RobotStructure, params, joints, tools=None):
@@ -269,6 +306,11 @@ def terminal_xyz(structure: RobotStructure, params: jax.Array, joints: jax.Array
     costs ~0.7 us per configuration this way against ~9 us through the frame form, whose
     rotation columns XLA then carries through every tangent. With several tools, each tool's
     point in frame n (three scalars) is selected per configuration before the push.
+
+    Its derivatives are JAX's own forward mode. The analytic twist columns below (`frame_axes`,
+    `twists`, `contract`) were measured on it too: 1.4x faster for the 3-row position W, 1.7x
+    slower for the 1-row plane W (three coordinate tangents are written where JAX's forward
+    mode writes one row), so they serve the pose residual only (docs/performance.md).
     """
     _check_params(structure, params)
     local = _select(
@@ -279,6 +321,153 @@ def terminal_xyz(structure: RobotStructure, params: jax.Array, joints: jax.Array
     p = _push_point(local, factors, _rotation_trig(factors))
     shape = joints.shape[1:]
     return tuple(jnp.broadcast_to(v, shape) for v in p)
+
+
+class _FactorAxis(NamedTuple):
+    """One elementary factor of the chain as its world-frame line, for analytic derivatives:
+    ``axis`` (3, B) the direction it rotates about or moves along, ``origin`` (3, B) a point
+    on the line (for rotations), ``index`` / ``gain`` the parameters in its value
+    (value = p[index] + (1 + p[gain]) q_joint), ``joint``, ``rate`` = 1 + k, ``reading``
+    (B,), and ``mask`` (B,) where the factor belongs to one tool among several (else None)."""
+
+    kind: str
+    axis: jax.Array
+    origin: jax.Array
+    index: int
+    gain: int | None
+    joint: int | None
+    rate: object
+    reading: jax.Array | None
+    mask: jax.Array | None
+
+
+def _materialise(frame: Frame, full) -> Frame:
+    """The frame's columns computed once and stored (`_stored`, on the 12 entries at once).
+
+    Why: every twist column of a frame's factors reads the frames before it; fused into each
+    column, XLA's CPU backend recomputed the chain up to that frame once per column (seen in
+    the optimised HLO: 30 cosines and 80 products in each column's loop).
+    `jax.lax.optimization_barrier` is dropped by the CPU compiler here (checked in the
+    optimised HLO). Measured, pose W at N = 100,000: 22 -> 8 us per configuration with the
+    link frames and the scalar cosines stored, then 3.5 with the columns written in place
+    (`contract`).
+    """
+    stacked = _stored(jnp.concatenate([jnp.broadcast_to(c, full) for c in frame]))
+    return tuple(stacked[3 * k : 3 * k + 3] for k in range(4))
+
+
+def frame_axes(structure: RobotStructure, params, joints, tools=None):
+    """The tool frame (columns (3, B), each configuration's own tool) and every factor's
+    world-frame line (`_FactorAxis`, in factor order: chain, then each tool's), for readings
+    ``joints`` (n, B). ``tools``: None, a tool index, or an index array (B,)."""
+    full = (3,) + joints.shape[1:]
+    factors = _factors(structure, params, joints, with_joints=True)
+    used = _tools_used(structure, tools)
+    tool_factors = [f for k in used for f in _tool_factors(structure, params, k)]
+    trig = _rotation_trig(factors + tool_factors, store_scalars=True)
+    tool_trig = iter(trig[len(factors) :])
+    ends = set(structure.frame_ends)
+    frame = _identity(joints.ndim - 1)
+    axes = []
+    for i, ((kind, axis, value, info), cs, spec) in enumerate(
+        zip(factors, trig[: len(factors)], structure.chain_factors, strict=True)
+    ):
+        joint, rate, reading = (info[0], info[1], info[3]) if info is not None else (None,) * 3
+        axes.append(
+            _FactorAxis(kind, frame[axis], frame[3], spec[2], spec[4], joint, rate, reading, None)
+        )
+        frame = _rotate(frame, axis, cs) if kind == "rot" else _translate(frame, axis, value)
+        if i in ends:
+            frame = _materialise(frame, full)
+    per_tool = {}
+    several = tools is not None and not isinstance(tools, int)
+    for k in used:
+        mask = (tools == k) if several else None
+        tip = frame
+        for kind, axis, index, _, _ in structure.tool_factors[k]:
+            cs = next(tool_trig)
+            axes.append(_FactorAxis(kind, tip[axis], tip[3], index, None, None, 1.0, None, mask))
+            if kind == "rot":
+                tip = _rotate(tip, axis, cs)
+            else:
+                tip = _translate(tip, axis, params[index])
+        per_tool[k] = tuple(jnp.broadcast_to(c, full) for c in tip)
+    return _select(tools, per_tool), axes
+
+
+def _cross(a, b):
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def twists(axes, point):
+    """Per factor, the world-frame twist (v, w) of the frame at ``point`` (3, B) per unit of
+    the factor's value: v = a x (P - o), w = a for a rotation; v = a, w = None (zero) for a
+    translation. Each is a list of three (B,) arrays (broadcast ones for the base factors)."""
+    out = []
+    for f in axes:
+        a = [f.axis[c] for c in range(3)]
+        if f.kind == "rot":
+            v, w = _cross(a, [point[c] - f.origin[c] for c in range(3)]), a
+        else:
+            v, w = a, None
+        if f.mask is not None:
+            v = [jnp.where(f.mask, c, 0.0) for c in v]
+            w = None if w is None else [jnp.where(f.mask, c, 0.0) for c in w]
+        out.append((v, w))
+    return out
+
+
+def parameter_columns(axes, columns):
+    """The columns by parameter: (parameter index, column) for each factor's own parameter and,
+    for joints with gains, the gain's column (reading x the factor's); ``columns`` per factor."""
+    out = []
+    for f, col in zip(axes, columns, strict=True):
+        out.append((f.index, col))
+        if f.gain is not None:
+            out.append((f.gain, [f.reading * c for c in col]))
+    return out
+
+
+def contract(columns, batch: int, tangent, index):
+    """sum_k columns[k] * tangent[index[k]]: rows (B, R) for columns of R entries each, as one
+    matrix product (K,) x (K, B R), column k a contiguous (B, R) block.
+
+    Why a product: under `jacfwd` the tangent is a batch of P unit vectors, so this is a
+    (P, K) x (K, B R) matrix product, which XLA runs as one library call, where JAX's forward
+    mode would push P tangents through the chain. Why blocks written in place: stacking the
+    K R entries by `jnp.stack` made XLA's CPU backend materialise each entry and then copy
+    them all in a concatenation that cost twice the product itself (profiled, pose W at
+    N = 100,000); each block is instead computed straight into its slice of one buffer. With
+    the tangents first the product needs no transpose; the one transpose left (to W's
+    (B R, P) layout) is fused with the weighting of the rows. Measured (pose W, PUMA 560,
+    N = 100,000, same run): in-place blocks 3.5, `jnp.stack` on the last axis 3.7, on the
+    first axis 3.8 us per configuration; JAX's forward mode 10.8.
+    """
+    n_rows = len(columns[0])
+    dtype = jnp.result_type(tangent)
+    stacked = jnp.zeros((len(columns), batch * n_rows), dtype=dtype)
+    for k, col in enumerate(columns):
+        block = jnp.stack([jnp.broadcast_to(c, (batch,)).astype(dtype) for c in col], axis=-1)
+        stacked = stacked.at[k].set(block.reshape(-1))
+    return (tangent[jnp.asarray(index)] @ stacked).reshape(batch, n_rows)
+
+
+def joint_tangent(axes, columns, tangent_joints):
+    """sum over joint factors of column * rate * dq_joint: the derivative by the readings
+    (entrywise per configuration; used when differentiating in the joint readings)."""
+    total = None
+    for f, col in zip(axes, columns, strict=True):
+        if f.joint is None:
+            continue
+        scale = f.rate * tangent_joints[f.joint]
+        term = jnp.stack([scale * c for c in col], axis=-1)
+        total = term if total is None else total + term
+    return total
+
+
+def is_symbolic_zero(tangent) -> bool:
+    """Whether a custom_jvp rule's tangent is a symbolic zero (that input is not differentiated)."""
+    return isinstance(tangent, SymbolicZero)
 
 
 def _check_joints(robot: Robot, joints) -> jax.Array:

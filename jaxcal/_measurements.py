@@ -30,15 +30,26 @@ With several tools on the arm, each configuration's terminal point is that of it
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._kinematics import chain, terminal_xyz
+from ._kinematics import (
+    chain,
+    contract,
+    frame_axes,
+    is_symbolic_zero,
+    joint_tangent,
+    parameter_columns,
+    stored_rows,
+    terminal_xyz,
+    twists,
+)
 from ._planes import Plane, chart_geometry, chart_start, chart_unknown_names
 from ._robot import Robot, RobotStructure
-from ._so3 import exp_entries, log_entries
+from ._so3 import exp_entries, left_jacobian_inverse_entries, log_entries
 
 POSITION = "position"
 POSE = "pose"
@@ -235,6 +246,91 @@ def _group_means(term: Term, coords):
     ]
 
 
+def _orientation_error(model, rotvecs):
+    """log(R_model R_measured^T) entrywise (three batch arrays); ``model[k][i]`` = R[i, k]."""
+    measured = exp_entries(rotvecs)
+    # E = R_model R_measured^T entrywise: E_ij = sum_k R_ik M_jk.
+    error = [
+        [sum(model[k][i] * measured[j][k] for k in range(3)) for j in range(3)] for i in range(3)
+    ]
+    return log_entries(error)
+
+
+def pose_rows(structure: RobotStructure, params, joints, tools, targets) -> jax.Array:
+    """The pose residual (n_configs, 6): P(q) - P_measured, then log(R(q) R_measured^T) (a
+    world-frame rotation vector). ``joints`` (n_joints, n_configs); ``tools`` None, an index
+    or one per configuration. Differentiable in params, joints and targets; its derivatives
+    are analytic (`_pose_rows_jvp`)."""
+    static = "rows" if tools is not None and not isinstance(tools, int) else tools
+    rows = tools if static == "rows" else None
+    return _pose_rows(structure, static, params, joints, rows, targets)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _pose_rows(structure, static_tools, params, joints, rows, targets):
+    tools = rows if static_tools == "rows" else static_tools
+    # The barrier makes XLA compute the frame once instead of once per consumer entry.
+    x, y, z, p = jax.lax.optimization_barrier(chain(structure, params, joints, tools))
+    wx, wy, wz = _orientation_error((x, y, z), (targets[:, 3], targets[:, 4], targets[:, 5]))
+    position = [p[c] - targets[:, c] for c in range(3)]
+    return jnp.stack(position + [wx, wy, wz], axis=-1)
+
+
+@partial(_pose_rows.defjvp, symbolic_zeros=True)
+def _pose_rows_jvp(structure, static_tools, primals, tangents):
+    """Analytic derivatives of the pose residual.
+
+    A factor's value moves the tool frame by its world-frame twist (`_kinematics.twists`):
+    the position rows by v = a x (P - o) (rotation) or a (translation), the rotation by w = a
+    (rotation only). The orientation rows then move by J_l^-1(e) w, e the residual rotation
+    vector (`left_jacobian_inverse_entries`), so the matrix log is needed at the residual's
+    value only, never under `jacfwd`. W is one matrix product of these 6-row columns with the
+    tangents (`_kinematics.contract`). Why: JAX's forward mode carries the whole frame (12
+    entries) and the log's expression through every tangent; measured at N = 100,000 (PUMA
+    560): 9 -> ~2 us per configuration (docs/performance.md). Checked against jacrev and
+    finite differences at large orientation errors and near a half turn
+    (tests/test_pose_jacobian.py).
+    """
+    params, joints, rows, targets = primals
+    d_params, d_joints, _, d_targets = tangents
+    tools = rows if static_tools == "rows" else static_tools
+    frame, axes = frame_axes(structure, params, joints, tools)
+    batch = joints.shape[1]
+    model = frame[:3]
+    rotvecs = (targets[:, 3], targets[:, 4], targets[:, 5])
+    error = _orientation_error(model, rotvecs)
+    # The log and J_l^-1 computed once and stored: fused into each of the ~50 orientation
+    # entries of the columns, XLA's CPU backend recomputed the log once per entry.
+    inverse = left_jacobian_inverse_entries(error)
+    stored = stored_rows(list(error) + [inverse[i][k] for i in range(3) for k in range(3)])
+    error = stored[:3]
+    inverse = [stored[3 + 3 * i : 6 + 3 * i] for i in range(3)]
+    columns = []
+    for v, w in twists(axes, frame[3]):
+        if w is None:
+            columns.append(v + [0.0, 0.0, 0.0])
+        else:
+            columns.append(v + [sum(inverse[i][k] * w[k] for k in range(3)) for i in range(3)])
+    primal = jnp.stack([frame[3][c] - targets[:, c] for c in range(3)] + list(error), axis=-1)
+    tangent = jnp.zeros((batch, 6), dtype=primal.dtype)
+    if not is_symbolic_zero(d_params):
+        index, cols = zip(*parameter_columns(axes, columns), strict=True)
+        tangent = tangent + contract(list(cols), batch, d_params, index)
+    if not is_symbolic_zero(d_joints):
+        extra = joint_tangent(axes, columns, d_joints)
+        if extra is not None:
+            tangent = tangent + extra
+    if not is_symbolic_zero(d_targets):
+        # The measurements' own derivative (rarely needed): JAX's forward mode through the
+        # measured rotation's exp and the log, the model frame held fixed.
+        def from_targets(t):
+            w = _orientation_error(model, (t[:, 3], t[:, 4], t[:, 5]))
+            return jnp.stack([-t[:, c] for c in range(3)] + list(w), axis=-1)
+
+        tangent = tangent + jax.jvp(from_targets, (targets,), (d_targets,))[1]
+    return primal, tangent
+
+
 def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> jax.Array:
     """Model minus measurement for one term, (n_configs, rows_per_config), unweighted; the
     point method's known distances are `pair_residual`."""
@@ -244,29 +340,8 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
         px, py, pz = jax.lax.optimization_barrier(terminal_points(structure, params, term))
         return jnp.stack([px, py, pz], axis=-1) - term.targets
     if term.method == POSE:
-        # The barrier makes XLA compute the frame once instead of once per consumer entry.
-        x, y, z, p = jax.lax.optimization_barrier(
-            chain(structure, params, term.joints.T, _tools_arg(structure, term))
-        )
-        model = (x, y, z)  # model[k][i] = R[i, k]
-        measured = exp_entries((term.targets[:, 3], term.targets[:, 4], term.targets[:, 5]))
-        # E = R_model R_measured^T entrywise: E_ij = sum_k R_ik M_jk.
-        error = [
-            [sum(model[k][i] * measured[j][k] for k in range(3)) for j in range(3)]
-            for i in range(3)
-        ]
-        wx, wy, wz = log_entries(error)
-        return jnp.stack(
-            [
-                p[0] - term.targets[:, 0],
-                p[1] - term.targets[:, 1],
-                p[2] - term.targets[:, 2],
-                wx,
-                wy,
-                wz,
-            ],
-            axis=-1,
-        )
+        tools = _tools_arg(structure, term)
+        return pose_rows(structure, params, term.joints.T, tools, term.targets)
     if term.method == PLANE:
         px, py, pz = terminal_points(structure, params, term)
         normals, offsets = _plane_geometry(term, unknowns)

@@ -101,3 +101,35 @@ def log_so3(rotation):
     """
     r = [[rotation[..., i, k] for k in range(3)] for i in range(3)]
     return jnp.stack(log_entries(r), axis=-1)
+
+
+def left_jacobian_inverse_entries(w):
+    """Entries [[J00, J01, J02], ...] of the inverse left Jacobian of SO(3) at rotation vectors
+    given as three batch arrays: log(exp(d) exp(w)) = w + J_l^-1(w) d + O(d^2), with
+
+        J_l^-1(w) = I - [w]x / 2 + c(t) [w]x^2,  c(t) = (1 - (t / 2) cot(t / 2)) / t^2,
+
+    t = |w| <= pi (c -> 1/12 at 0, series there; 1 / pi^2 at a half turn, where cot -> 0). It
+    is how a world-frame rotation of R moves the residual log(R M^T): the pose residual's
+    orientation rows differentiate through it instead of through the matrix log.
+    """
+    wx, wy, wz = w
+    theta2 = wx * wx + wy * wy + wz * wz
+    small = theta2 < 1e-4
+    safe2 = jnp.where(small, 1.0, theta2)
+    half = 0.5 * jnp.sqrt(safe2)
+    closed = (1.0 - half * jnp.cos(half) / jnp.sin(half)) / safe2
+    series = 1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0
+    c = jnp.where(small, series, closed)
+    v = (wx, wy, wz)
+    skew = ((0.0, -wz, wy), (wz, 0.0, -wx), (-wy, wx, 0.0))
+    # [w]x^2 = w w^T - t^2 I
+    return [
+        [
+            (1.0 if i == j else 0.0)
+            - 0.5 * skew[i][j]
+            + c * (v[i] * v[j] - (theta2 if i == j else 0.0))
+            for j in range(3)
+        ]
+        for i in range(3)
+    ]
