@@ -104,14 +104,19 @@ class Solution:
 
 
 def _evaluate(fn, x, args):
-    """Residuals and their Jacobian (forward mode: the many-rows, few-columns case)."""
+    """Residuals and the transposed Jacobian J^T (b, m), by forward mode (the many-rows,
+    few-columns case): one pushforward per unknown, the tangents on the first axis.
 
-    def with_aux(v):
-        r = fn(v, args)
-        return r, r
-
-    jacobian, residuals = jax.jacfwd(with_aux, has_aux=True)(x)
-    return residuals, jacobian
+    Why J^T: that is the layout the pushforwards produce, and the one the products J^T J and
+    J^T r read. Kept as J (what `jax.jacfwd` returns), XLA's CPU backend computed the whole
+    Jacobian twice per iteration, once per layout, since the two are the same numbers under
+    a transpose it would rather recompute than copy (profiled: a method-2 sweep trial).
+    """
+    basis = jnp.eye(x.shape[0], dtype=x.dtype)
+    residuals, jacobian_t = jax.vmap(
+        lambda t: jax.jvp(lambda v: fn(v, args), (x,), (t,)), out_axes=(None, 0)
+    )(basis)
+    return residuals, jacobian_t
 
 
 def _qr_step(jacobian, residuals, scale, damping):
@@ -140,7 +145,7 @@ def normal_equations_limit(dtype=jnp.float64) -> float:
     return float(1.0 / np.sqrt(np.finfo(dtype).eps))
 
 
-def _damped_step(jacobian, residuals, normal, gradient, scale, damping):
+def _damped_step(jacobian_t, residuals, normal, gradient, scale, damping):
     """The scaled step s of min |J D^-1 s + r|^2 + damping |s|^2, and whether it came from
     the normal equations.
 
@@ -169,7 +174,7 @@ def _damped_step(jacobian, residuals, normal, gradient, scale, damping):
         return -jax.scipy.linalg.cho_solve((chol, True), g)
 
     def qr_step(_):
-        return _qr_step(jacobian, residuals, scale, damping)
+        return _qr_step(jacobian_t.T, residuals, scale, damping)
 
     step = jax.lax.cond(by_cholesky, cholesky_step, qr_step, None)
     return step, by_cholesky
@@ -187,7 +192,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         x=x0,
         trial=x0,
         r=jnp.zeros(m, dtype),
-        j=jnp.zeros((m, b), dtype),
+        jt=jnp.zeros((b, m), dtype),
         normal=jnp.zeros((b, b), dtype),
         gradient=jnp.zeros(b, dtype),
         cost=jnp.asarray(jnp.inf, dtype),
@@ -208,12 +213,26 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
 
     def body(state):
         first = state["iteration"] < 0
-        r_new, j_new = _evaluate(fn, state["trial"], args)
+        r_new, jt_new = _evaluate(fn, state["trial"], args)
         cost_new = 0.5 * jnp.sum(r_new**2)
+
         # J^T J and J^T r: the one pass over J the step needs; the finiteness check and the
         # column norms come from them (a non-finite entry of J makes its diagonal non-finite).
-        normal_new = j_new.T @ j_new
-        gradient_new = j_new.T @ r_new
+        # Formed in a branch (skipped when the residuals are already non-finite) that J^T
+        # passes through, so that it is one stored operand: XLA's CPU backend otherwise fused
+        # the whole Jacobian computation into each of its consumers (the products, the pick
+        # below), computing W two or three times per iteration (profiled: a method-2 sweep
+        # trial of 100 configurations, 91 -> 164 trials/s with the branches and J^T).
+        def normal_system(jac_t):
+            return jac_t @ jac_t.T, jac_t @ r_new, jac_t
+
+        def not_formed(jac_t):
+            nan = jnp.asarray(jnp.nan, dtype)
+            return jnp.full((b, b), nan), jnp.full(b, nan), jac_t
+
+        normal_new, gradient_new, jt_new = jax.lax.cond(
+            jnp.isfinite(cost_new), normal_system, not_formed, jt_new
+        )
         finite = (
             jnp.isfinite(cost_new)
             & jnp.all(jnp.isfinite(normal_new))
@@ -244,7 +263,8 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
 
         x = pick(state["trial"], state["x"])
         r = pick(r_new, state["r"])
-        j = pick(j_new, state["j"])
+        # A branch, not a select, for the same reason (see normal_system).
+        jt = jax.lax.cond(accept, lambda: jt_new, lambda: state["jt"])
         normal = pick(normal_new, state["normal"])
         gradient = pick(gradient_new, state["gradient"])
         cost_kept = pick(cost_new, cost)
@@ -285,7 +305,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         later = status == RUNNING
         status = jnp.where(later & (iteration >= options.max_iterations), MAX_ITERATIONS, status)
 
-        step_scaled, by_cholesky = _damped_step(j, r, normal, gradient, scale, damping)
+        step_scaled, by_cholesky = _damped_step(jt, r, normal, gradient, scale, damping)
         dx = step_scaled / scale
         # The linear model's decrease, 0.5 |r|^2 - 0.5 |r + J dx|^2, from the normal matrix
         # (no pass over J; and no cancellation between two nearly equal costs).
@@ -294,7 +314,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
             x=x,
             trial=x + dx,
             r=r,
-            j=j,
+            jt=jt,
             normal=normal,
             gradient=gradient,
             cost=cost_kept,
@@ -314,7 +334,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
     return Solution(
         x=final["x"],
         residuals=final["r"],
-        jacobian=final["j"],
+        jacobian=final["jt"].T,
         status=final["status"],
         iterations=final["iteration"],
         cost_initial=final["cost_initial"],
