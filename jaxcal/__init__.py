@@ -58,11 +58,19 @@ from ._robot_io import robot_from_dict as robot_from_dict
 from ._robot_io import robot_to_toml as robot_to_toml
 from ._robot_io import save_robot as save_robot
 from ._runtime import configure_runtime as configure_runtime
+from ._simulate import ErrorScale as ErrorScale
+from ._simulate import Noise as Noise
+from ._simulate import perturb as perturb
+from ._simulate import simulate_data as simulate_data
 from ._solvers import Solution as Solution
 from ._solvers import SolverOptions as SolverOptions
 from ._solvers import gauss_newton as gauss_newton
 from ._solvers import levenberg_marquardt as levenberg_marquardt
 from ._solvers import parameter_covariance as parameter_covariance
+from ._study import Study as Study
+from ._study import load_study as load_study
+from ._sweep import TrialRunner as TrialRunner
+from ._sweep import run_study as run_study
 from ._validate import split_holdout as split_holdout
 from ._validate import validate as validate
 

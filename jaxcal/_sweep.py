@@ -67,28 +67,29 @@ def method_setup(study: Study, method: str, solver: str, n_configs: int):
 
 
 def batching(mesh: Mesh) -> str:
-    """How the trials of a chunk are batched: "map" (one compiled loop over the trials, each
-    solve stopping at its own iteration count) on a single CPU device, where vmap only adds
-    work (every trial iterates as long as the slowest; measured in benchmarks/run.py: 1.7x
-    fewer trials/s); "vmap" elsewhere, where batching feeds an accelerator or the devices of
-    the mesh. Results agree to the solver's tolerance either way."""
-    single_cpu = mesh.devices.size == 1 and mesh.devices.flat[0].platform == "cpu"
-    return "map" if single_cpu else "vmap"
+    """How the trials of a chunk are batched: "map" (one compiled loop over each device's
+    trials, each solve stopping at its own iteration count) on CPU devices, where vmap only
+    adds work (every trial iterates as long as the slowest; measured on one device in
+    benchmarks/bench_sweep.py: 1.7x fewer trials/s); "vmap" on accelerators, where batching
+    feeds the device. Either way the trials are split over the mesh's devices, and results
+    agree to the solver's tolerance."""
+    on_cpu = all(d.platform == "cpu" for d in mesh.devices.flat)
+    return "map" if on_cpu else "vmap"
 
 
 def device_mesh() -> Mesh:
-    """A one-axis mesh over every device: trials are split across it."""
+    """A one-axis mesh over every device (of every process): trials are split across it."""
     return Mesh(np.array(jax.devices()), ("trials",))
 
 
-@partial(jax.jit, static_argnums=(0, 1), static_argnames=("mode",))
+@partial(jax.jit, static_argnums=(0, 1), static_argnames=("mode", "mesh"))
 def _run_chunk(
     setup,
     structure,
     nominal,
     planes_rows,
     regroup,
-    keys,
+    key_data,
     level,
     sensor,
     joint_noise,
@@ -96,30 +97,51 @@ def _run_chunk(
     high,
     options,
     mode="vmap",
+    mesh=None,
 ):
     one = partial(trial, setup, structure, nominal, planes_rows, regroup)
     settings = (level, sensor, joint_noise, low, high, options)
-    if mode == "map":
+    if mode == "vmap":
+        keys = jax.random.wrap_key_data(key_data)
+        return jax.vmap(one, in_axes=(0,) + (None,) * 6)(keys, *settings)
+
+    def local(data):
+        keys = jax.random.wrap_key_data(data)
         return jax.lax.map(lambda key: one(key, *settings, sequential=True), keys)
-    return jax.vmap(one, in_axes=(0,) + (None,) * 6)(keys, *settings)
+
+    if mesh is None or mesh.devices.size == 1:
+        return local(key_data)
+    # Each device loops over its own share of the trials (a loop over a sharded axis would
+    # not be split by the partitioner); nothing is exchanged between the devices, so the
+    # replication checks have nothing to check.
+    per_device = jax.shard_map(
+        local, mesh=mesh, in_specs=P("trials"), out_specs=P("trials"), check_vma=False
+    )
+    return per_device(key_data)
 
 
 def run_chunk(
     setup, robot: Robot, planes_rows, regroup, keys, cell: Cell, options, mesh=None, mode=None,
     size=None,
 ):  # fmt: skip
-    """Run one chunk of trials (keys (T, ...)) of a cell, sharded over the mesh's devices;
+    """Run one chunk of trials (keys (T,)) of a cell, split over the mesh's devices;
     ``mode``: "map" or "vmap" (default: `batching`); ``size``: pad the chunk to this many
-    trials (repeating the last key), so chunks of a study share one compiled program."""
+    trials (repeating the last key), so chunks of a study share one compiled program.
+
+    Under `jax.distributed` the mesh spans every process's devices: each process computes
+    the same keys, hands its devices their share (`jax.make_array_from_callback`), and gets
+    every trial's outputs back (`process_allgather`)."""
     mesh = mesh or device_mesh()
     mode = mode or batching(mesh)
     n_devices = mesh.devices.size
-    count = keys.shape[0]
+    data = np.asarray(jax.random.key_data(keys))
+    count = data.shape[0]
     target = max(count, size or count)
     padded = -(-target // n_devices) * n_devices
     if padded != count:
-        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], padded - count, axis=0)])
-    keys = jax.device_put(keys, NamedSharding(mesh, P("trials")))
+        data = np.concatenate([data, np.repeat(data[-1:], padded - count, axis=0)])
+    sharding = NamedSharding(mesh, P("trials"))
+    key_data = jax.make_array_from_callback(data.shape, sharding, lambda index: data[index])
     low, high = (jnp.asarray(b) for b in robot.joint_bounds())
     out = _run_chunk(
         setup,
@@ -127,7 +149,7 @@ def run_chunk(
         robot.params,
         jnp.asarray(planes_rows),
         jnp.asarray(regroup),
-        keys,
+        key_data,
         cell.error_level,
         cell.noise,
         cell.joint_noise,
@@ -135,23 +157,112 @@ def run_chunk(
         high,
         options,
         mode=mode,
+        mesh=mesh,
     )
-    if jax.process_count() > 1:  # trials sharded across hosts: gather every host's share
+    if jax.process_count() > 1:  # trials sharded across processes: gather every share
         from jax.experimental import multihost_utils
 
         out = multihost_utils.process_allgather(out, tiled=True)
     return {k: np.asarray(v)[:count] for k, v in out.items()}
 
 
-def trial_keys(seed: int, cell: int, start: int, count: int):
+@partial(jax.jit, static_argnums=3)
+def _trial_keys(seed, cell, start, count: int):
     base = jax.random.fold_in(jax.random.key(seed), cell)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + count))
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(start + jnp.arange(count))
+
+
+def trial_keys(seed: int, cell: int, start: int, count: int):
+    """The PRNG keys of trials start .. start + count - 1 of a cell: from (seed, cell, trial)
+    alone, so results do not depend on chunking. (Jitted: eager, it cost ~5 ms a chunk.)"""
+    return _trial_keys(
+        jnp.asarray(seed, dtype=jnp.uint32), jnp.asarray(cell), jnp.asarray(start), count
+    )
+
+
+TRIAL_OUTPUTS = (
+    "data_ok", "status", "iterations", "initial_error", "final_rms", "base_error", "z_rms",
+)  # fmt: skip
+
+
+class TrialRunner:
+    """Runs the trials of a study's cells, as `jaxcal sweep` does, without writing anything.
+
+    Each (method, solver, n_configs) setup (the structural identifiability analysis and the
+    regrouping matrix) is computed once and kept; chunks are padded to one size, so a cell
+    setup compiles once. The trials of a chunk are split over every device (of every process,
+    under `jax.distributed`), and every process gets every trial's outputs back.
+
+        runner = jaxcal.TrialRunner(jaxcal.load_study("study.toml"))
+        out = runner.run(0, start=0, count=64)  # cell 0, trials 0..63
+
+    ``run`` returns per-trial NumPy arrays: ``data_ok`` (every configuration was found),
+    ``status`` (the solver's code), ``iterations``, ``initial_error`` (median position error
+    of the nominal robot, m), ``final_rms`` (held-out residual RMS after calibration),
+    ``base_error`` (largest error of the identified base parameters) and ``z_rms`` (the
+    noisy-minus-clean estimate in predicted standard deviations, RMS; NaN without a usable
+    noise-free twin). ``mode``: "map" or "vmap" (default `batching` of the mesh).
+    """
+
+    def __init__(self, study: Study, mesh: Mesh | None = None, mode: str | None = None):
+        self.study = study
+        self.mesh = mesh or device_mesh()
+        self.mode = mode or batching(self.mesh)
+        self.options = SolverOptions(max_iterations=study.max_iterations)
+        self._setups: dict = {}
+
+    def cell(self, cell) -> Cell:
+        return cell if isinstance(cell, Cell) else self.study.cells()[int(cell)]
+
+    def setup(self, cell):
+        """(setup, regroup, planes rows, identifiability) of a cell (see `method_setup`)."""
+        cell = self.cell(cell)
+        key = (cell.method, cell.solver, cell.n_configs)
+        if key not in self._setups:
+            self._setups[key] = method_setup(self.study, *key)
+        return self._setups[key]
+
+    def run(self, cell, start: int = 0, count: int | None = None, size: int | None = None):
+        """Trials ``start .. start + count - 1`` of ``cell`` (a `Cell` or its index; count
+        defaults to the rest of the study), in chunks of the study's chunk size (``size``)."""
+        cell = self.cell(cell)
+        count = self.study.trials - start if count is None else count
+        chunk = size or min(self.study.chunk, self.study.trials)
+        setup, regroup, planes_rows, _ = self.setup(cell)
+        parts = []
+        for begin in range(start, start + count, chunk):
+            n = min(chunk, start + count - begin)
+            keys = trial_keys(self.study.seed, cell.index, begin, n)
+            parts.append(
+                run_chunk(
+                    setup,
+                    self.study.robot,
+                    planes_rows,
+                    regroup,
+                    keys,
+                    cell,
+                    self.options,
+                    self.mesh,
+                    mode=self.mode,
+                    size=chunk,
+                )  # fmt: skip
+            )
+        if not parts:
+            return {k: np.zeros(0) for k in TRIAL_OUTPUTS}
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def run_study(study: Study, out_dir: Path, quiet: bool = False) -> list[dict]:
     """Run (or resume) a study, writing trials.csv as each chunk finishes, then summary.json
-    and the plots."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    and the plots; returns the summary.
+
+    Under `jax.distributed` (several processes, each with its devices) every process runs
+    this with the same arguments: the trials of each chunk are split over all devices, every
+    process gets all of them back (`run_chunk`), and only process 0 writes files and shows
+    progress (docs/performance.md has the launch commands)."""
+    writer = jax.process_index() == 0
+    if writer:
+        out_dir.mkdir(parents=True, exist_ok=True)
     trials_path = out_dir / "trials.csv"
     meta_path = out_dir / "study.json"
     cells = study.cells()
@@ -165,54 +276,49 @@ def run_study(study: Study, out_dir: Path, quiet: bool = False) -> list[dict]:
             )
         rows = read_rows(trials_path)
     done = {(r["cell"], r["trial"]) for r in rows}
-    write_text_atomic(
-        meta_path,
-        json.dumps(
-            {
-                "study": str(study.path),
-                "robot": str(study.robot_path),
-                "digest": study.digest,
-                "trials": study.trials,
-                "seed": study.seed,
-                "devices": [str(d) for d in jax.devices()],
-            },
-            indent=2,
+    if writer:
+        write_text_atomic(
+            meta_path,
+            json.dumps(
+                {
+                    "study": str(study.path),
+                    "robot": str(study.robot_path),
+                    "digest": study.digest,
+                    "trials": study.trials,
+                    "seed": study.seed,
+                    "devices": [str(d) for d in jax.devices()],
+                    "processes": jax.process_count(),
+                },
+                indent=2,
+            )
+            + "\n",
         )
-        + "\n",
-    )
-    mesh = device_mesh()
-    options = SolverOptions(max_iterations=study.max_iterations)
+    runner = TrialRunner(study)
     total = len(cells) * study.trials
-    bar = progress(total, quiet=quiet, unit="trials", initial=len(done))
-    setups = {}
+    bar = progress(total, quiet=quiet or not writer, unit="trials", initial=len(done))
+    size = min(study.chunk, study.trials)
     for cell in cells:
-        key = (cell.method, cell.solver, cell.n_configs)
-        if key not in setups:
-            setups[key] = method_setup(study, *key)
-        setup, regroup, planes_rows, _ = setups[key]
         for start in range(0, study.trials, study.chunk):
-            size = min(study.chunk, study.trials - start)
-            if all((cell.index, t) in done for t in range(start, start + size)):
+            count = min(study.chunk, study.trials - start)
+            if all((cell.index, t) in done for t in range(start, start + count)):
                 continue
-            keys = trial_keys(study.seed, cell.index, start, size)
-            out = run_chunk(
-                setup, study.robot, planes_rows, regroup, keys, cell, options, mesh,
-                size=min(study.chunk, study.trials),
-            )  # fmt: skip
+            out = runner.run(cell, start, count, size=size)
             rows = [
                 r
                 for r in rows
-                if not (r["cell"] == cell.index and start <= r["trial"] < start + size)
+                if not (r["cell"] == cell.index and start <= r["trial"] < start + count)
             ]
             rows += rows_for(cell, start, out)
-            write_text_atomic(
-                trials_path, csv_text(sorted(rows, key=lambda r: (r["cell"], r["trial"])))
-            )
-            bar.update(size, label=f"{cell.method}/{cell.solver} level {cell.error_level:g}")
+            if writer:
+                write_text_atomic(
+                    trials_path, csv_text(sorted(rows, key=lambda r: (r["cell"], r["trial"])))
+                )
+            bar.update(count, label=f"{cell.method}/{cell.solver} level {cell.error_level:g}")
     bar.close()
     summary = summarise(cells, rows)
-    write_text_atomic(out_dir / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
-    write_plots(summary, out_dir)
+    if writer:
+        write_text_atomic(out_dir / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+        write_plots(summary, out_dir)
     return summary
 
 
@@ -237,6 +343,8 @@ def run_command(args) -> int:
         raise ValueError(f"{out_dir}: is the study's own folder; write results elsewhere")
     started = time.perf_counter()
     summary = run_study(study, out_dir, quiet=args.quiet)
+    if jax.process_index() != 0:  # under jax.distributed, process 0 reports
+        return 0
     print(
         f"{'method':<14} {'solver':<6} {'level':>7} {'N':>5} {'noise':>8} {'trials':>6} "
         f"{'conv %':>7} {'init err m':>11} {'final rms m':>12} {'std ratio':>9}"
