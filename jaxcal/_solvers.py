@@ -165,13 +165,21 @@ def _damped_step(jacobian_t, residuals, normal, gradient, scale, damping):
     a = normal / jnp.outer(scale, scale) + damping * eye
     g = gradient / scale
     chol = jnp.linalg.cholesky(a)
+    # L^-1 once (one triangular solve): it bounds the condition number and gives the step by
+    # two small products. |A^-1|_1 = |L^-T L^-1|_1 <= |L^-1|_inf |L^-1|_1, so the test is
+    # conservative (it may pick QR a little early, never Cholesky too late); the step's error
+    # through L^-1, ~cond(L) eps = sqrt(cond(A)) eps, is within what the test allows. Why
+    # not cho_solve: on the 23 x 23 systems of a sweep trial each LAPACK call costs more in
+    # overhead than in arithmetic (docs/performance.md).
     l_inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
-    a_inv = l_inv.T @ l_inv
-    condition = jnp.max(jnp.sum(jnp.abs(a), axis=0)) * jnp.max(jnp.sum(jnp.abs(a_inv), axis=0))
+    inverse_norm = jnp.max(jnp.sum(jnp.abs(l_inv), axis=1)) * jnp.max(
+        jnp.sum(jnp.abs(l_inv), axis=0)
+    )
+    condition = jnp.max(jnp.sum(jnp.abs(a), axis=0)) * inverse_norm
     by_cholesky = jnp.isfinite(condition) & (condition <= normal_equations_limit(a.dtype))
 
     def cholesky_step(_):
-        return -jax.scipy.linalg.cho_solve((chol, True), g)
+        return -(l_inv.T @ (l_inv @ g))
 
     def qr_step(_):
         return _qr_step(jacobian_t.T, residuals, scale, damping)
