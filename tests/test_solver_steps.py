@@ -1,0 +1,74 @@
+"""The damped step (issue 16 item 2): Cholesky of the scaled normal equations when their
+condition number is at most 1 / sqrt(eps), QR of the stacked system otherwise, and the same
+step either way where both apply."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcal
+from jaxcal._solvers import _damped_step, _qr_step, normal_equations_limit
+
+
+def _system(rng, m, b, condition):
+    """A Jacobian (m, b) with singular values spread log-evenly up to ``condition``."""
+    u, _ = np.linalg.qr(rng.normal(size=(m, b)))
+    v, _ = np.linalg.qr(rng.normal(size=(b, b)))
+    singular = np.logspace(0, -np.log10(condition), b)
+    jac = (u * singular) @ v.T * rng.uniform(0.1, 10.0, size=b)  # badly scaled columns too
+    return jnp.asarray(jac), jnp.asarray(rng.normal(size=m))
+
+
+def _step(jac, r, damping):
+    scale = jnp.linalg.norm(jac, axis=0)
+    return jax.jit(_damped_step)(jac.T, r, jac.T @ jac, jac.T @ r, scale, damping), scale
+
+
+@pytest.mark.parametrize("damping", [0.0, 1e-6, 1e-3])
+def test_well_conditioned_steps_are_cholesky_and_match_qr(damping):
+    rng = np.random.default_rng(0)
+    jac, r = _system(rng, 300, 23, 1e3)
+    (step, by_cholesky), scale = _step(jac, r, damping)
+    assert bool(by_cholesky)
+    reference = _qr_step(jac, r, scale, damping)
+    np.testing.assert_allclose(
+        step, reference, rtol=1e-9, atol=1e-12 * float(jnp.abs(reference).max())
+    )
+
+
+def test_ill_conditioned_steps_fall_back_to_qr():
+    rng = np.random.default_rng(1)
+    jac, r = _system(rng, 300, 23, 1e7)  # cond(J^T J) ~ 1e14 > 1 / sqrt(eps)
+    (step, by_cholesky), scale = _step(jac, r, 0.0)
+    assert not bool(by_cholesky)
+    np.testing.assert_array_equal(step, _qr_step(jac, r, scale, 0.0))
+    assert normal_equations_limit() == pytest.approx(1.0 / np.sqrt(np.finfo(np.float64).eps))
+
+
+def test_rank_deficient_gauss_newton_step_stays_finite():
+    rng = np.random.default_rng(2)
+    jac, r = _system(rng, 200, 10, 10.0)
+    jac = jnp.concatenate([jac, jac[:, :1]], axis=1)  # a repeated column: J^T J singular
+    (step, by_cholesky), _ = _step(jac, r, 0.0)
+    assert not bool(by_cholesky)
+    assert bool(jnp.all(jnp.isfinite(step)))
+
+
+def test_a_calibration_takes_its_steps_by_cholesky_and_reports_them(puma, perturb):
+    """Position data of a perturbed PUMA: every step by the normal equations, counted in the
+    solution, and the fit reaches the noise."""
+    rng = np.random.default_rng(3)
+    real = perturb(puma, 4, scale=0.05)
+    data, _ = jaxcal.simulate_data(real, puma, "position", 200, rng, noise=jaxcal.Noise(1e-5))
+    term = jaxcal.position_term(puma, data.joints, data.targets)
+    problem = jaxcal.Problem(puma.structure, (term,))
+    ident = jaxcal.structural_identifiability(puma, problem)
+    kept = tuple(int(i) for i in np.flatnonzero(ident.kept_mask))
+    solution = jax.jit(jaxcal.solve_base)(problem.restrict(kept, problem.initial_vector(puma)))
+    assert int(solution.status) == 1
+    assert int(solution.cholesky_steps) == int(solution.iterations)
+    rms = float(jnp.sqrt(2 * solution.cost / solution.residuals.shape[0]))
+    assert rms < 2e-5
