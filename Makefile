@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench bench-quick bench-peers lint clean
+.PHONY: setup demo test bench bench-quick bench-gate bench-compare bench-readme bench-peers lint clean
 
 setup: $(STAMP)
 
@@ -20,11 +20,26 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest
 
+# The benchmarks (benchmarks/README.md): full (~10 min) and quick (~1.5 min) runs, each target
+# with PASS/MISS and the NumPy baseline of the same run beside it.
 bench: setup
 	$(BIN)/python benchmarks/run.py
 
 bench-quick: setup
 	$(BIN)/python benchmarks/run.py --quick
+
+# A quick run against the committed baseline: fails when a row is 1.5x slower.
+bench-gate: setup
+	$(BIN)/python benchmarks/run.py --quick --gate
+
+# Before / after side by side (REV: the revision to compare with; default where this branch
+# left main), alternating the two in child processes.
+bench-compare: setup
+	$(BIN)/python benchmarks/compare.py $(if $(REV),--before $(REV))
+
+# A full run that rewrites the README's performance table between its markers.
+bench-readme: setup
+	$(BIN)/python benchmarks/run.py --update-readme
 
 # Optional: the peer library (pybotics) next to jaxcal, and its rows at N = 100 and 1,000
 # (several minutes). --no-deps: pybotics pins numpy < 2, which jax cannot use; it runs on 2.

@@ -184,21 +184,25 @@ def _rotation_trig(factors, store_scalars: bool = False) -> list:
         (jnp.cos(f[2]), jnp.sin(f[2])) if f[0] == "rot" and i not in joint_slots else None
         for i, f in enumerate(factors)
     ]
-    phases = {}
-    for i in joint_slots:
+
+    def phase_trig(i):
         _, rate, offset, reading = factors[i][3]
         phase = offset if isinstance(rate, float) else offset + (rate - 1.0) * reading
-        phases[i] = (jnp.cos(phase), jnp.sin(phase))
+        return jnp.cos(phase), jnp.sin(phase)
+
+    phases = None
     if store_scalars:
-        trig, phases = _store_scalar_pairs(trig, phases)
+        trig, phases = _store_scalar_pairs(trig, {i: phase_trig(i) for i in joint_slots})
     if not joint_slots:
         return trig
     readings = jnp.stack([factors[i][3][3] for i in joint_slots])
     m = len(joint_slots)
     stored = _stored(jnp.concatenate([jnp.cos(readings), jnp.sin(readings)]))
     for a, i in enumerate(joint_slots):
+        # (in this order, as before store_scalars existed: the programs of the kinematics'
+        # other users are unchanged by it, checked on their lowered text)
         cos_q, sin_q = stored[a], stored[m + a]
-        cos_p, sin_p = phases[i]
+        cos_p, sin_p = phases[i] if phases is not None else phase_trig(i)
         trig[i] = (cos_q * cos_p - sin_q * sin_p, sin_q * cos_p + cos_q * sin_p)
     return trig
 
