@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._kinematics import chain, terminal_xyz
-from ._planes import Plane, chart_geometry, chart_start, chart_unknown_names
+from ._planes import Plane, chart_geometry, chart_start, chart_unknown_names, tls_plane
 from ._robot import Robot, RobotStructure
 from ._so3 import exp_entries, log_entries
 
@@ -129,8 +129,11 @@ class Term:
 
     @property
     def dof_used(self) -> int:
-        """Degrees of freedom eliminated in closed form (3 per common point)."""
-        return 3 * self.n_labels if self.method == POINT else 0
+        """Degrees of freedom eliminated in closed form (3 per common point or projected
+        plane)."""
+        if self.method == POINT:
+            return 3 * self.n_labels
+        return 3 * sum(chart == "projected" for chart in self.charts)
 
     def unknown_names(self) -> tuple[str, ...]:
         if self.method == DISTANCE:
@@ -200,17 +203,39 @@ class Term:
         return out
 
 
-def _plane_geometry(term: Term, unknowns: jax.Array):
-    """Per-plane unit normals (n_planes, 3) and offsets (n_planes,) at these unknowns."""
+def _plane_geometry(term: Term, unknowns: jax.Array, points=None):
+    """Per-plane unit normals (n_planes, 3) and offsets (n_planes,) at these unknowns;
+    ``points`` (the term's terminal points, three (n_configs,) arrays) for projected planes."""
     normals, offsets = [], []
     cursor = 0
     for p, chart in enumerate(term.charts):
-        width = 0 if chart == "known" else 3
-        normal, offset = chart_geometry(term.planes[p], chart, unknowns[cursor : cursor + width])
+        width = len(chart_unknown_names(0, chart))
+        if chart == "projected":
+            if points is None:
+                raise ValueError("a projected plane needs the terminal points")
+            on_p = (
+                term.weight if term.n_labels == 1 else jnp.where(term.labels == p, term.weight, 0)
+            )
+            normal, offset = tls_plane(jnp.stack(points, axis=-1), on_p, term.planes[p, :3])
+        else:
+            normal, offset = chart_geometry(
+                term.planes[p], chart, unknowns[cursor : cursor + width]
+            )
         cursor += width
         normals.append(normal)
         offsets.append(offset)
     return jnp.stack(normals), jnp.stack(offsets)
+
+
+def project_planes(term: Term) -> Term:
+    """The same data with every unknown plane eliminated in closed form (chart "projected",
+    variable projection, Golub and Pereyra 1973: the residuals are those of the full problem
+    at its best planes for the current robot, so the cost is the full cost minimised over the
+    planes and, by the envelope theorem, has the same gradient in the robot parameters)."""
+    if term.method != PLANE:
+        return term
+    charts = tuple("projected" if c in ("abc", "tilt") else c for c in term.charts)
+    return dataclasses.replace(term, charts=charts)
 
 
 def _tools_arg(structure: RobotStructure, term: Term):
@@ -269,7 +294,7 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
         )
     if term.method == PLANE:
         px, py, pz = terminal_points(structure, params, term)
-        normals, offsets = _plane_geometry(term, unknowns)
+        normals, offsets = _plane_geometry(term, unknowns, (px, py, pz))
         # Elementwise per plane (a gather of per-row normals is slow under jacfwd on CPU).
         distance = 0.0
         for p in range(term.n_labels):

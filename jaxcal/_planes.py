@@ -8,6 +8,11 @@ cannot hold a plane through the world origin, so an unknown plane is coordinated
 * ``"abc"``: the paper's (a, b, c), for planes at least `ABC_MIN_DISTANCE` from the origin.
 * ``"tilt"``: the normal n0 + t1 e1 + t2 e2 (normalised) and the offset d0 + s, regular for
   planes through or near the origin, where an estimate may have to cross it.
+* ``"projected"``: no unknowns; the plane is eliminated in closed form (variable projection):
+  for the current robot it is the total-least-squares plane of its own terminal points
+  (`tls_plane`), the plane an unknown-plane solve would pick for that robot. It still uses 3
+  degrees of freedom of the data. Never chosen for a data file; the robust planar solve
+  (`_basin`) refits unknown planes with it.
 
 Inside a `Term` a plane is a row of 10 numbers (unit normal, offset, tangent basis e1, e2): the
 traced form. `Plane` is the host form: parsed from ``--plane`` text or a study file, fitted to
@@ -22,7 +27,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-CHARTS = ("known", "abc", "tilt")
+CHARTS = ("known", "abc", "tilt", "projected")
 # A plane far enough from the world origin is coordinated by the paper's (a, b, c); nearer, by
 # the tilt chart, because a x + b y + c z + 1 = 0 cannot pass through the origin.
 ABC_MIN_DISTANCE = 0.05
@@ -214,7 +219,10 @@ def chart_start(row: np.ndarray, chart: str) -> np.ndarray:
 
 
 def chart_geometry(row, chart: str, unknowns):
-    """Unit normal (3,) and offset of a plane at its chart's unknowns (traced)."""
+    """Unit normal (3,) and offset of a plane at its chart's unknowns (traced); a projected
+    plane depends on the terminal points instead (`tls_plane`)."""
+    if chart == "projected":
+        raise ValueError("a projected plane is the TLS plane of its points; use tls_plane")
     if chart == "known":
         return row[:3], row[3]
     if chart == "abc":
@@ -222,6 +230,37 @@ def chart_geometry(row, chart: str, unknowns):
         return unknowns / norm, -1.0 / norm
     direction = row[:3] + unknowns[0] * row[4:7] + unknowns[1] * row[7:10]
     return direction / jnp.sqrt(jnp.sum(direction**2)), row[3] + unknowns[2]
+
+
+def chart_unknowns(row, chart: str, normal, offset):
+    """The unknowns of ``chart`` (reference ``row``) that describe the plane n . x = d: the
+    inverse of `chart_geometry` (traced). abc: (a, b, c) = -n / d (eq. 6); tilt: with n
+    oriented like the reference normal n0, n is proportional to n0 + t1 e1 + t2 e2 for
+    t_k = (n . e_k) / (n . n0), and s = d - d0. Known and projected planes have none."""
+    if chart == "abc":
+        return -normal / offset
+    if chart == "tilt":
+        flip = jnp.where(normal @ row[:3] < 0, -1.0, 1.0)
+        n, d = flip * normal, flip * offset
+        along = n @ row[:3]
+        return jnp.stack([n @ row[4:7] / along, n @ row[7:10] / along, d - row[3]])
+    return jnp.zeros(0, dtype=normal.dtype)
+
+
+def tls_plane(points, weight, reference):
+    """The weighted total-least-squares plane of points (N, 3): the unit normal and offset
+    minimising sum_i w_i^2 (n . P_i - d)^2, i.e. the elimination of an unknown plane for
+    fixed robot parameters (variable projection). d is the weighted centroid's distance and
+    n the eigenvector of the smallest eigenvalue of the weighted scatter (differentiable
+    while that eigenvalue is simple), oriented like ``reference`` (a normal). Weights 0 leave
+    a point out (another plane's configuration)."""
+    w2 = weight**2
+    centroid = jnp.sum(points * w2[:, None], axis=0) / jnp.sum(w2)
+    centred = (points - centroid) * weight[:, None]
+    _, vectors = jnp.linalg.eigh(centred.T @ centred)
+    normal = vectors[:, 0]
+    normal = jnp.where(normal @ reference < 0, -normal, normal)
+    return normal, normal @ centroid
 
 
 def traced_tangent_basis(normal):
