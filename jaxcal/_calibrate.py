@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, robust_host
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
 from ._measurements import PLANE, Term, configuration_sizes
 from ._methods import plane_starts, synthetic_term
@@ -36,6 +37,7 @@ from ._runtime import require_x64
 from ._solvers import CONVERGED, SOLVERS, STATUS_MESSAGES, STATUS_NAMES, SolverOptions
 
 IMPLAUSIBLE = "implausible"
+DEGENERATE = "degenerate"
 LOSSES = ("linear", "huber", "cauchy")
 # Robust scale and tuning constants (95% efficiency at Gaussian noise).
 _MAD_TO_SIGMA = 1.4826
@@ -170,8 +172,9 @@ class CalibrationResult:
         problem: the data terms (weights as the solver saw them); x: the final stacked unknowns
             (planes, robot); x_initial: their start.
         identifiability: the structural analysis that chose the unknowns.
-        status: 'converged', 'stalled', 'diverged', 'max_iterations' or 'implausible';
-            solver_status: what the solver said; message: in words.
+        status: 'converged', 'stalled', 'diverged', 'max_iterations', 'implausible' or
+            'degenerate' (a robot folded onto the plane); solver_status: what the solver
+            said; message: in words.
         iterations, rms_before, rms_after: residual RMS over all data rows, in the data's
             units (metres for position, plane, point and distance rows).
         std: (posterior) standard deviation per identified name; covariance: their matrix.
@@ -181,6 +184,11 @@ class CalibrationResult:
         prior: identified name -> prior sigma; implausible: the parameters moved beyond their
             plausibility bound (name, change, bound).
         solver: 'lm' or 'gn'.
+        strategy: the solve used, 'robust' or 'plain' (`_basin`); search: what the robust
+            solve did (whether it searched, attempts, scale of the re-gauge), or None.
+        moved_non_identifiable: non-identifiable parameters the solve moved off nominal
+            (the robust solve's wide polish, when the base set cannot represent the real
+            robot's base); the calibrated robot carries their values.
     """
 
     robot: Robot
@@ -210,6 +218,9 @@ class CalibrationResult:
     plausibility: Plausibility | None = None
     row_scale: float = 1.0
     tool_form: str = "file"
+    strategy: str = "plain"
+    search: dict | None = None
+    moved_non_identifiable: tuple = ()
 
     @property
     def converged(self) -> bool:
@@ -335,6 +346,9 @@ class CalibrationResult:
             "anchors": self.anchors(),
             "tools": [t for t in tools if t] if any(tools) else [],
             "tool_form": self.tool_form,
+            "strategy": self.strategy,
+            "search": dict(self.search) if self.search is not None else None,
+            "moved_non_identifiable": list(self.moved_non_identifiable),
             "prior": dict(self.prior),
             "plausibility": self.plausibility.to_json() if self.plausibility else None,
             "implausible": [dict(e) for e in self.implausible],
@@ -476,6 +490,7 @@ def calibrate(
     noise: float | None = None,
     plausible: Plausibility | None = None,
     regular_tools: bool = True,
+    strategy: str = "robust",
 ) -> CalibrationResult:
     """Identify the robot's base parameters (and unknown planes, anchors) from data terms.
 
@@ -508,7 +523,16 @@ def calibrate(
             no estimate can bring the point nearer the flange axis than |d|); the calibrated
             robot is written back in the file's form, exactly, and the report's
             ``tool_form`` says "point". Not applied when ``identifiability``, ``free``,
-            ``fix`` or ``prefer`` name the file's own tool parameters.
+            ``fix`` or ``prefer`` name the file's own tool parameters, nor after a robust
+            search that reached a fit at the noise floor (implausible only because the real
+            robot is far from nominal: the re-gauge already wrote its tool in the file's form).
+        strategy: ``"robust"`` (default): for planar data with Levenberg-Marquardt and no
+            prior, the plain solve first and, when its fit is not plausible (RMS above
+            max(1e-4 x the initial RMS, 0.1 mm), or a robot folded onto the plane), the
+            wide-basin solve of `_basin` (a gauge-free search on scale-invariant residuals
+            with restarts, a change of representative back to the base set, a polish); the
+            plain solve elsewhere. ``"plain"``: Levenberg-Marquardt / Gauss-Newton over the
+            base set from the nominal robot, nothing else.
     Raises:
         ValueError: for an unknown solver or loss, bad patterns, too few measurements for the
             unknowns, or weak data.
@@ -520,6 +544,7 @@ def calibrate(
     settings = dict(
         solver=solver, options=options, prefer=prefer, seed=seed, loss=loss,
         allow_weak_data=allow_weak_data, free=free, fix=fix, noise=noise, plausible=plausible,
+        strategy=strategy,
     )  # fmt: skip
     regular = with_point_tools(robot)
     tool_names = sorted(set(robot.parameter_names) - set(regular.parameter_names))
@@ -544,7 +569,7 @@ def calibrate(
         first = _calibrate_robot(
             robot, terms, identifiability=identifiability, prior=prior, **settings
         )
-        if first.status == "converged" or not can_regularise:
+        if first.status == "converged" or not can_regularise or _reached_far(first):
             return first
     # The file's tool form cannot reach every point (see `_polar_tool_floored`), or it did not
     # end well (a stall, the iteration limit, an implausible robot): identify the tools as
@@ -577,14 +602,28 @@ def calibrate(
     return min((first, second), key=rank)
 
 
+def _reached_far(result: CalibrationResult) -> bool:
+    """Whether a result is implausible only because the robust search found a real robot far
+    from nominal: its fit is at the noise floor and not folded. Identifying the tools as
+    points cannot do better there (and would pay a second search)."""
+    return bool(
+        result.status == IMPLAUSIBLE
+        and result.search is not None
+        and result.search.get("searched")
+        and result.search.get("fit_plausible")
+    )
+
+
 def _calibrate_robot(
     robot: Robot, terms, *, solver, options, prefer, identifiability, seed, loss,
-    allow_weak_data, free, fix, prior, noise, plausible,
+    allow_weak_data, free, fix, prior, noise, plausible, strategy="robust",
 ) -> CalibrationResult:  # fmt: skip
     """`calibrate` on the robot as given (its own tool forms)."""
     require_x64("calibrate")
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; use 'lm' or 'gn'")
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown strategy {strategy!r}; use {' or '.join(STRATEGIES)}")
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}; use {', '.join(LOSSES)}")
     if noise is not None and not (math.isfinite(noise) and noise > 0):
@@ -642,6 +681,16 @@ def _calibrate_robot(
     solution = _solve_jit(solved.restrict(kept, x0), options, solver, x0[jnp.asarray(kept)])
     # Refuse weak data before anything else is read back (the solve runs meanwhile).
     excitation = _check_excitation(solved, x0, kept, fast) if check else None
+    # The reference the base set is embedded in: the nominal robot, or the robust solve's
+    # (non-identifiable parameters it had to move; see `_basin`).
+    x_ref = x0
+    search = None
+    robust = strategy == "robust" and applies(solved, solver)
+    if robust:
+        solution, x_ref, search = robust_host(
+            robot, solved, identifiability, x0, solution, options, solver, _solve_jit,
+            seed=seed, unit=row_scale,
+        )  # fmt: skip
     iterations = int(solution.iterations)
     data0 = np.asarray(_data_rows(problem, x0))
     rms_before = float(np.sqrt(np.mean(data0**2)))
@@ -699,7 +748,7 @@ def _calibrate_robot(
     robust_weights = None
     if loss != "linear":
         for _ in range(_IRLS_MAX_ROUNDS):
-            x_now = jnp.asarray(x0).at[jnp.asarray(kept)].set(solution.x)
+            x_now = jnp.asarray(x_ref).at[jnp.asarray(kept)].set(solution.x)
             rows = np.asarray(_data_rows(problem, x_now))
             new = _robust_weights(problem, rows, base_weights, loss)
             if (
@@ -715,7 +764,7 @@ def _calibrate_robot(
                 base * np.sqrt(w) for base, w in zip(base_weights, robust_weights, strict=True)
             ]
             solved = _scaled(problem, weights, row_scale).with_prior(prior_rows)
-            solution = _solve_jit(solved.restrict(kept, x0), options, solver, solution.x)
+            solution = _solve_jit(solved.restrict(kept, x_ref), options, solver, solution.x)
             iterations += int(solution.iterations)
         for t_index, w in enumerate(robust_weights):
             for row in np.flatnonzero(w < 0.5):
@@ -723,7 +772,7 @@ def _calibrate_robot(
                     {"term": t_index, "configuration": int(row), "weight": float(w[row])}
                 )
 
-    cov_unit, singular, x_final, rows = jax.device_get(_finish(solved, solution, x0, kept))
+    cov_unit, singular, x_final, rows = jax.device_get(_finish(solved, solution, x_ref, kept))
     final = np.asarray(_data_rows(problem, jnp.asarray(x_final)))
     if noise is not None or prior_kept:
         cov = cov_unit
@@ -744,24 +793,58 @@ def _calibrate_robot(
     solver_status = STATUS_NAMES[status_code]
     status, message = solver_status, STATUS_MESSAGES.get(status_code, "")
     plausibility = plausible if plausible is not None else Plausibility()
-    robot_kept = [(i, n) for i, n in zip(kept, kept_names, strict=True) if i >= problem.n_unknowns]
+    kept_set = set(kept)
+    moved = tuple(
+        names[i]
+        for i in range(problem.n_unknowns, len(names))
+        if i not in kept_set and abs(float(x_final[i]) - float(x0[i])) > 1e-12
+    )
+    # The plausibility bounds cover every robot parameter the solve moved: the base set and
+    # the non-identifiable parameters a robust solve had to move.
+    checked = [i for i in kept if i >= problem.n_unknowns] + [names.index(n) for n in moved]
     implausible = plausibility.check(
-        [n for _, n in robot_kept],
-        [float(x0[i]) for i, _ in robot_kept],
-        [float(x_final[i]) for i, _ in robot_kept],
+        [names[i] for i in checked],
+        [float(x0[i]) for i in checked],
+        [float(x_final[i]) for i in checked],
         prior_kept,
     )
+    if search is not None:
+        # Whether the end point fits like the truth (the robust solve's own test), for
+        # `_reached_far` and the messages below.
+        search["fit_plausible"] = bool(
+            not search["folded"]
+            and fit_is_plausible(
+                float(solution.cost), float(solution.cost_initial), status_code,
+                problem.n_rows, row_scale,
+            )
+        )  # fmt: skip
     if implausible:
         status = IMPLAUSIBLE
         listed = ", ".join(
             f"{e['name']} by {e['change']:+.3g} (bound {e['bound']:.3g})" for e in implausible[:6]
         )
-        message = (
-            f"implausible: the estimate moves {listed}{' ...' if len(implausible) > 6 else ''} "
-            "from nominal: the data do not pin the robot down (a degenerate valley or a wrong "
-            "minimum). Give a prior (--prior length=...,angle=...), fix parameters "
-            "(--free / --fix), add data of another kind, or widen --plausible"
-        )
+        more = " ..." if len(implausible) > 6 else ""
+        if search is not None and search["searched"] and search["fit_plausible"]:
+            # The robust search reached a fit at the noise floor this far from nominal: the
+            # verdict is about the size of the change, which the user must confirm.
+            message = (
+                f"implausible: the estimate moves {listed}{more} from nominal, with a fit at "
+                "the noise floor (the robust solve's search found it from a start this far "
+                "off): the real robot is far from its nominal model, or the data admit "
+                "another robot. If the change is real, rerun with --plausible off "
+                "(Plausibility(enabled=False)) to accept it; otherwise give a nominal robot "
+                "closer to the real one, a prior (--prior), or data of another kind"
+            )
+        else:
+            message = (
+                f"implausible: the estimate moves {listed}{more} from nominal: the data do "
+                "not pin the robot down (a degenerate valley or a wrong minimum). Give a "
+                "prior (--prior length=...,angle=...), fix parameters (--free / --fix), add "
+                "data of another kind, or widen --plausible"
+            )
+    if search is not None and search["folded"]:
+        # Folded onto the plane: a wrong robot whatever its parameter changes.
+        status, message = DEGENERATE, DEGENERATE_MESSAGE
     return CalibrationResult(
         robot=robot.with_params(robot_params),
         nominal=robot,
@@ -789,6 +872,9 @@ def _calibrate_robot(
         implausible=tuple(implausible),
         plausibility=plausibility,
         row_scale=row_scale,
+        strategy="robust" if robust else "plain",
+        search=search,
+        moved_non_identifiable=moved,
     )
 
 

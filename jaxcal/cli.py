@@ -269,6 +269,7 @@ def cmd_calibrate(args) -> int:
         prior=prior,
         noise=args.noise,
         plausible=plausible,
+        strategy=args.strategy,
     )
     method_label = "+".join([args.method] + [e[0] for e in extras])
     report = result.report(method_label)
@@ -598,6 +599,14 @@ def make_parser() -> Parser:
     )
     p.add_argument("--weight", type=float, default=1.0, help="weight of the main data")
     p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument(
+        "--strategy",
+        choices=("robust", "plain"),
+        default="robust",
+        help="robust (default): for planar data with --solver lm, a wide-basin search when "
+        "the plain solve's fit is not plausible; plain: LM / GN over the base set from the "
+        "nominal robot only",
+    )
     p.add_argument(
         "--loss",
         choices=("linear", "huber", "cauchy"),
