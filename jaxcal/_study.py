@@ -19,6 +19,10 @@ from ._robot import Robot
 from ._robot_io import load_robot
 from ._sampling import generic_plane
 
+# How planar cells with LM are solved (`_basin`): "robust" (the default of `jaxcal calibrate`
+# too) or "plain".
+STUDY_STRATEGIES = ("robust", "plain")
+
 # Methods a study simulates (the traced simulator covers these; distance data are not
 # simulated in studies yet).
 STUDY_METHODS = ("position", "pose", "point", "plane-known", "plane-unknown")
@@ -38,6 +42,7 @@ _STUDY_KEYS = (
     "group_size",
     "name",
     "description",
+    "strategy",
 )
 
 
@@ -72,6 +77,7 @@ class Study:
     planes: dict[int, tuple[np.ndarray, float]]
     group_size: int
     digest: str
+    strategy: str = "robust"
 
     def cells(self) -> list[Cell]:
         grid = itertools.product(
@@ -170,6 +176,9 @@ def load_study(path: str | Path, trials: int | None = None, seed: int | None = N
     if not planes and any(m.startswith("plane") for m in methods):
         planes = {0: Plane.coerce(generic_plane(robot, np.random.default_rng(seed_value)))}
     group_size = integer("group_size", 5, 2)
+    strategy = doc.get("strategy", "robust")
+    if strategy not in STUDY_STRATEGIES:
+        _fail(path, f"strategy must be one of {', '.join(STUDY_STRATEGIES)}, not {strategy!r}")
     for n in n_configs:
         if n < 10:
             _fail(path, f"n_configs {n} is too small; use at least 10")
@@ -195,4 +204,5 @@ def load_study(path: str | Path, trials: int | None = None, seed: int | None = N
         planes=planes,
         group_size=group_size,
         digest=digest,
+        strategy=strategy,
     )

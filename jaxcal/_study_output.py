@@ -10,8 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ._basin import STATUS_NAMES_ALL
 from ._files import write_bytes_atomic
-from ._solvers import CONVERGED, STATUS_NAMES
+from ._solvers import CONVERGED
 from ._study import Cell
 
 # A trial counts as converged when the solver says so and the held-out residual RMS is below
@@ -19,6 +20,10 @@ from ._study import Cell
 # correct calibration reaches, far below any wrong local minimum.
 SUCCESS_FLOOR = 1e-6
 SUCCESS_NOISE_FACTOR = 10.0
+# ... and when the calibrated robot has the truth's shape: its held-out terminal points match
+# the truth's up to a similarity to this RMS (m). Plane data are fitted exactly by degenerate
+# robots too (folded flat onto the plane, or shrunk to a point of it), which this rules out.
+SHAPE_TOL = 1e-3
 
 TRIAL_COLUMNS = (
     "cell",
@@ -37,6 +42,7 @@ TRIAL_COLUMNS = (
     "final_rms_m",
     "base_error_max",
     "z_rms",
+    "shape_error_m",
 )
 
 
@@ -48,10 +54,13 @@ def rows_for(cell: Cell, start: int, out: dict) -> list[dict]:
     rows = []
     threshold = success_threshold(cell)
     for i in range(len(out["status"])):
-        status = STATUS_NAMES[int(out["status"][i])]
+        status = STATUS_NAMES_ALL[int(out["status"][i])]
         ok = bool(out["data_ok"][i])
         converged = (
-            ok and int(out["status"][i]) == CONVERGED and float(out["final_rms"][i]) <= threshold
+            ok
+            and int(out["status"][i]) == CONVERGED
+            and float(out["final_rms"][i]) <= threshold
+            and float(out["shape_error"][i]) <= SHAPE_TOL
         )
         rows.append(
             {
@@ -71,6 +80,7 @@ def rows_for(cell: Cell, start: int, out: dict) -> list[dict]:
                 "final_rms_m": float(out["final_rms"][i]),
                 "base_error_max": float(out["base_error"][i]),
                 "z_rms": float(out["z_rms"][i]),
+                "shape_error_m": float(out["shape_error"][i]),
             }
         )
     return rows
@@ -103,6 +113,7 @@ def read_rows(path: Path) -> list[dict]:
                 "final_rms_m",
                 "base_error_max",
                 "z_rms",
+                "shape_error_m",
             ):
                 row[key] = float(row[key])
             rows.append(row)
@@ -136,6 +147,14 @@ def summarise(cells: list[Cell], rows: list[dict]) -> list[dict]:
                 "trials": len(mine),
                 "data_failed": len(mine) - len(valid),
                 "converged_rate": len(good) / len(valid) if valid else None,
+                # fits of the held-out data with another shape than the truth's (a folded
+                # robot), whatever the solver said
+                "degenerate": sum(
+                    1
+                    for r in valid
+                    if r["final_rms_m"] <= success_threshold(cell)
+                    and not r["shape_error_m"] <= SHAPE_TOL
+                ),
                 "initial_error_median_m": float(
                     np.median([r["initial_error_median_m"] for r in valid])
                 )

@@ -22,6 +22,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from ._basin import applies, make_plan
 from ._calibrate import structural_identifiability
 from ._files import json_safe, write_text_atomic
 from ._methods import Context, get_method
@@ -35,7 +36,8 @@ from ._trial import Setup, regroup_matrix, trial
 
 
 def method_setup(study: Study, method: str, solver: str, n_configs: int):
-    """Static setup of a cell (kept set from the structural analysis), the regrouping matrix
+    """Static setup of a cell (kept set from the structural analysis; the robust solve's plan
+    for planar data with LM unless the study's strategy is plain), the regrouping matrix
     mapping the truth's dropped parameters onto its base parameters, the planes' rows and the
     analysis itself."""
     robot = study.robot
@@ -62,6 +64,9 @@ def method_setup(study: Study, method: str, solver: str, n_configs: int):
         charts=term.charts if spec.planar else (),
         plane_ids=tuple(sorted(study.planes)) if spec.planar else (),
         regroup_dropped=dropped,
+        plan=make_plan(robot, problem, ident, study.seed)
+        if study.strategy == "robust" and applies(problem, solver)
+        else None,
     )
     return setup, regroup, planes_rows, ident
 

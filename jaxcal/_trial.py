@@ -6,9 +6,12 @@
    joint space (methods 1 and 2), or groups pulled onto common points (point method); probe
    or sensor noise, then encoder noise;
 3. calibrate over the method's structural identifiable set (`Problem.restrict`, `solve_base`:
-   the same core as `jaxcal calibrate`);
+   the same core as `jaxcal calibrate`), for planar data with LM by the robust solve of
+   `_basin` (the study's ``strategy``, as `jaxcal calibrate --strategy`);
 4. score on held-out data of the same real robot: plane distance, position error or group
-   spread; the initial error (median position error of the data configurations); the error of
+   spread; the shape of the calibrated robot against the truth's (held-out terminal points
+   after the best similarity: plane data are fitted exactly by robots folded onto the plane
+   too); the initial error (median position error of the data configurations); the error of
    the identified base parameters against the truth's base parameters (regrouping relations);
    and, with noise, the estimate minus the noise-free estimate of the same trial in units of the
    predicted standard deviation (the basis of ``std_ratio``).
@@ -22,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._basin import DEGENERATE, RobustPlan, random_readings, robust_solve
 from ._measurements import PLANE, POINT, POSE, POSITION, Term, _plane_geometry
 from ._methods import get_method
 from ._planes import traced_fit
@@ -44,6 +48,7 @@ class Setup:
     charts: tuple[str, ...]
     plane_ids: tuple[int, ...]
     regroup_dropped: tuple[int, ...]
+    plan: RobustPlan | None = None  # the robust solve's plan (None: the plain solve)
 
 
 def _initial_planes(points, labels, n_planes, charts):
@@ -122,8 +127,19 @@ def trial(
     def problem_for(joints, targets):
         return _problem_for(setup, structure, nominal, planes_true, joints, targets, labels)
 
+    kept = jnp.asarray(setup.kept)
+
     def solve(problem, x_full):
-        return solve_base(problem.restrict(setup.kept, x_full), options, setup.solver)
+        """(Solution over the base set, the whole final vector, folded)."""
+        if setup.plan is not None:
+            qr = random_readings(low, high)
+            restarts = jax.random.fold_in(key, 7)
+            solution, x, info = robust_solve(
+                setup.plan, problem, x_full, qr, options, restarts, setup.solver
+            )
+            return solution, x, info["folded"]
+        solution = solve_base(problem.restrict(setup.kept, x_full), options, setup.solver)
+        return solution, x_full.at[kept].set(solution.x), jnp.asarray(False)
 
     # The noisy data and their noise-free twin (the same real robot and configurations), solved
     # side by side as a batch of two: the clean estimate is what the noisy one scatters around.
@@ -133,11 +149,12 @@ def trial(
         (problem, x_full0),
         problem_for(data["clean_q"], data["clean_targets"]),
     )
-    both = jax.lax.map(lambda a: solve(*a), pair) if sequential else jax.vmap(solve)(*pair)
+    both, x_both, folded = (
+        jax.lax.map(lambda a: solve(*a), pair) if sequential else jax.vmap(solve)(*pair)
+    )
     solution = jax.tree.map(lambda a: a[0], both)
     reference = both.x[1]
-    kept = jnp.asarray(setup.kept)
-    x_est = x_full0.at[kept].set(solution.x)
+    x_est = x_both[0]
     cov, _ = parameter_covariance(solution, problem.dof_used)
     std = jnp.sqrt(jnp.maximum(jnp.diagonal(cov), 0.0))
     noisy = (sensor > 0) | (joint_noise > 0)
@@ -175,6 +192,9 @@ def trial(
         sums = jax.ops.segment_sum(held_est, held_labels, num_segments=groups)
         means = sums / setup.group_size
         final = jnp.sqrt(jnp.mean(jnp.sum((held_est - means[held_labels]) ** 2, axis=1)))
+    # Every equivalent robot (another representative of the truth) scores ~0 here; a robot
+    # folded onto the plane or shrunk to a point scores its whole extent.
+    shape = shape_error(held_est, _points(structure, real, held_q))
     # Base parameters of the truth (regrouping relations, robot parameters only): dropped
     # parameters stay at nominal in the model, so the base parameters it estimates are the
     # truth's kept values plus the regrouped deviations of its dropped ones.
@@ -186,13 +206,26 @@ def trial(
     base_error = jnp.max(jnp.abs(solution.x[idx] - true_base[idx]))
     return dict(
         data_ok=data["enough"],
-        status=solution.status,
+        status=jnp.where(folded[0], DEGENERATE, solution.status),
         iterations=solution.iterations,
         initial_error=initial_error,
         final_rms=final,
         base_error=base_error,
         z_rms=z_rms,
+        shape_error=shape,
     )
+
+
+def shape_error(estimated, true):
+    """RMS of true - (s R estimated + t) over points (N, 3) for the best similarity (s, R, t):
+    the orthogonal Procrustes problem with scaling (Umeyama 1991, without the reflection
+    correction: R orthogonal, so a mirror image counts as the same shape). With centred
+    point sets A, B and the SVD A^T B = U S V^T, R = U V^T and s = trace(S) / |A|^2."""
+    a = estimated - jnp.mean(estimated, axis=0)
+    b = true - jnp.mean(true, axis=0)
+    u, singular, vt = jnp.linalg.svd(a.T @ b)
+    scale = jnp.sum(singular) / jnp.maximum(jnp.sum(a**2), 1e-300)
+    return jnp.sqrt(jnp.mean(jnp.sum((scale * a @ u @ vt - b) ** 2, axis=1)))
 
 
 def regroup_matrix(names, ident, kept, n_unknowns) -> tuple[np.ndarray, tuple[int, ...]]:
