@@ -233,10 +233,11 @@ def make_plan(robot, problem: Problem, identifiability, seed: int = 0) -> Robust
 
 
 def random_readings(low, high, n: int = N_RANDOM):
-    """Fixed random readings uniform over the joint ranges (traced; the same for every solve
-    of a robot): where the extent rho and the flatness are measured."""
-    u = jax.random.uniform(jax.random.key(RANDOM_SEED), (n, low.shape[0]), dtype=low.dtype)
-    return low + u * (high - low)
+    """Fixed random readings uniform over the joint ranges ``low``..``high`` (NumPy or traced;
+    the same for every solve of a robot): where the extent rho and the flatness are measured.
+    The uniform draws are a NumPy constant, so nothing is compiled for them."""
+    unit = np.random.default_rng(RANDOM_SEED).random((n, low.shape[0]))
+    return low + unit * (high - low)
 
 
 def extent(problem: Problem, x, qr):
@@ -560,7 +561,6 @@ def robust_solve(
 
 
 _flatness_jit = jax.jit(flatness)
-_readings_jit = jax.jit(random_readings, static_argnames=("n",))
 _search_jit = jax.jit(search_and_regauge, static_argnames=("plan",))
 
 
@@ -576,8 +576,7 @@ def robust_host(
     kept = tuple(int(i) for i in np.flatnonzero(identifiability.kept_mask))
     index = jnp.asarray(kept)
     m = problem.n_rows
-    low, high = (jnp.asarray(b) for b in robot.joint_bounds())
-    qr = _readings_jit(low, high)
+    qr = jnp.asarray(random_readings(*robot.joint_bounds()))
     flat0 = float(_flatness_jit(problem, x0, qr))
 
     def folded(x):

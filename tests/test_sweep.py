@@ -39,7 +39,7 @@ def _rows(folder):
         return list(csv.DictReader(handle))
 
 
-NUMBERS = ("initial_error_median_m", "final_rms_m", "base_error_max", "z_rms")
+NUMBERS = ("initial_error_median_m", "final_rms_m", "base_error_max", "z_rms", "shape_error_m")
 
 
 def assert_same_rows(one, two):
