@@ -569,7 +569,9 @@ def calibrate(
         first = _calibrate_robot(
             robot, terms, identifiability=identifiability, prior=prior, **settings
         )
-        if first.status == "converged" or not can_regularise or _reached_far(first):
+        if not can_regularise or _reached_far(first):
+            return first
+        if first.status == "converged" and not _searched_in_vain(first):
             return first
     # The file's tool form cannot reach every point (see `_polar_tool_floored`), or it did not
     # end well (a stall, the iteration limit, an implausible robot): identify the tools as
@@ -611,6 +613,18 @@ def _reached_far(result: CalibrationResult) -> bool:
         and result.search is not None
         and result.search.get("searched")
         and result.search.get("fit_plausible")
+    )
+
+
+def _searched_in_vain(result: CalibrationResult) -> bool:
+    """Whether the robust search ran and still ended with a fit unlike the truth's: then the
+    tools are tried as points too, converged or not. (A real robot whose tool point lies
+    within millimetres of the last axis is representable in the polar form only blown up
+    tens of times, with its noise: the point form holds another length.)"""
+    return bool(
+        result.search is not None
+        and result.search.get("searched")
+        and not result.search.get("fit_plausible")
     )
 
 

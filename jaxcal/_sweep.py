@@ -28,11 +28,11 @@ from ._files import json_safe, write_text_atomic
 from ._methods import Context, get_method
 from ._problem import Problem
 from ._progress import progress
-from ._robot import Robot
+from ._robot import Robot, with_point_tools
 from ._solvers import SolverOptions
 from ._study import Cell, Study, load_study
 from ._study_output import csv_text, read_rows, rows_for, summarise, write_plots
-from ._trial import Setup, regroup_matrix, trial
+from ._trial import PointForm, Setup, regroup_matrix, trial
 
 
 def method_setup(study: Study, method: str, solver: str, n_configs: int):
@@ -54,6 +54,7 @@ def method_setup(study: Study, method: str, solver: str, n_configs: int):
         if spec.planar
         else np.zeros((0, 10))
     )
+    robust = study.strategy == "robust" and applies(problem, solver)
     setup = Setup(
         method=method,
         solver=solver,
@@ -64,11 +65,30 @@ def method_setup(study: Study, method: str, solver: str, n_configs: int):
         charts=term.charts if spec.planar else (),
         plane_ids=tuple(sorted(study.planes)) if spec.planar else (),
         regroup_dropped=dropped,
-        plan=make_plan(robot, problem, ident, study.seed)
-        if study.strategy == "robust" and applies(problem, solver)
-        else None,
+        plan=make_plan(robot, problem, ident, study.seed) if robust else None,
+        point_form=_point_form(study, method) if robust else None,
     )
     return setup, regroup, planes_rows, ident
+
+
+def _point_form(study: Study, method: str) -> PointForm | None:
+    """The second try of a robust trial: the tools as points, with their own structural base
+    set and plan (what `calibrate` does when the file's tool form does not end well; None
+    when the robot's tools are points already)."""
+    regular = with_point_tools(study.robot)
+    if regular is study.robot:
+        return None
+    term = get_method(method).template_term(
+        regular, Context(planes=study.planes), np.random.default_rng(study.seed)
+    )
+    problem = Problem(regular.structure, (term,))
+    ident = structural_identifiability(regular, problem, seed=study.seed)
+    return PointForm(
+        structure=regular.structure,
+        nominal=tuple(float(v) for v in np.asarray(regular.params)),
+        kept=tuple(int(i) for i in np.flatnonzero(ident.kept_mask)),
+        plan=make_plan(regular, problem, ident, study.seed),
+    )
 
 
 def batching(mesh: Mesh) -> str:

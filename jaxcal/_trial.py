@@ -25,14 +25,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._basin import DEGENERATE, RobustPlan, random_readings, robust_solve
+from ._basin import DEGENERATE, RobustPlan, fit_is_plausible, random_readings, robust_solve
 from ._measurements import PLANE, POINT, POSE, POSITION, Term, _plane_geometry
 from ._methods import get_method
 from ._planes import traced_fit
 from ._problem import Problem, solve_base
+from ._robot import RobotStructure
 from ._sampling import _points
 from ._simulate import simulate_traced
-from ._solvers import parameter_covariance
+from ._solvers import CONVERGED, MAX_ITERATIONS, parameter_covariance
+
+
+@dataclasses.dataclass(frozen=True)
+class PointForm:
+    """The robot with its frame tools written as points (`_robot.with_point_tools`) and its
+    own structural base set and robust plan: the second try of a trial, as `calibrate`
+    identifies the tools as points when the file's form does not end well."""
+
+    structure: RobotStructure
+    nominal: tuple[float, ...]
+    kept: tuple[int, ...]
+    plan: RobustPlan
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +62,7 @@ class Setup:
     plane_ids: tuple[int, ...]
     regroup_dropped: tuple[int, ...]
     plan: RobustPlan | None = None  # the robust solve's plan (None: the plain solve)
+    point_form: PointForm | None = None  # the second try (robust solves of frame tools only)
 
 
 def _initial_planes(points, labels, n_planes, charts):
@@ -128,18 +142,45 @@ def trial(
         return _problem_for(setup, structure, nominal, planes_true, joints, targets, labels)
 
     kept = jnp.asarray(setup.kept)
+    qr = random_readings(low, high)
+    restarts = jax.random.fold_in(key, 7)
 
     def solve(problem, x_full):
-        """(Solution over the base set, the whole final vector, folded)."""
+        """(Solution over the base set, the whole final vector, folded, retry): retry when a
+        robust search ended with a fit unlike the truth's (`calibrate`'s test)."""
         if setup.plan is not None:
-            qr = random_readings(low, high)
-            restarts = jax.random.fold_in(key, 7)
             solution, x, info = robust_solve(
                 setup.plan, problem, x_full, qr, options, restarts, setup.solver
             )
-            return solution, x, info["folded"]
+            good = fit_is_plausible(
+                solution.cost, solution.cost_initial, solution.status, problem.n_rows
+            )
+            retry = info["searched"] & ~(good & ~info["folded"])
+            return solution, x, info["folded"], retry
         solution = solve_base(problem.restrict(setup.kept, x_full), options, setup.solver)
-        return solution, x_full.at[kept].set(solution.x), jnp.asarray(False)
+        return solution, x_full.at[kept].set(solution.x), jnp.asarray(False), jnp.asarray(False)
+
+    form = setup.point_form
+
+    def solve_points(joints, targets, retry):
+        """The point form's robust solve of the same data when ``retry``: (status, iterations,
+        cost, whole final vector of the point form)."""
+        nominal_p = jnp.asarray(form.nominal)
+        problem_p, x_p = _problem_for(
+            setup, form.structure, nominal_p, planes_true, joints, targets, labels
+        )
+
+        def run():
+            solution, x, info = robust_solve(
+                form.plan, problem_p, x_p, qr, options, restarts, setup.solver
+            )
+            status = jnp.where(info["folded"], DEGENERATE, solution.status)
+            return status, solution.iterations, solution.cost, x
+
+        def skip():
+            return jnp.asarray(MAX_ITERATIONS), jnp.asarray(0), jnp.asarray(jnp.inf), x_p
+
+        return jax.lax.cond(retry, run, skip)
 
     # The noisy data and their noise-free twin (the same real robot and configurations), solved
     # side by side as a batch of two: the clean estimate is what the noisy one scatters around.
@@ -149,9 +190,32 @@ def trial(
         (problem, x_full0),
         problem_for(data["clean_q"], data["clean_targets"]),
     )
-    both, x_both, folded = (
+    both, x_both, folded, retry = (
         jax.lax.map(lambda a: solve(*a), pair) if sequential else jax.vmap(solve)(*pair)
     )
+    status = jnp.where(folded, DEGENERATE, both.status)
+    iterations = both.iterations
+    # With the point form's answer kept (as `calibrate` keeps the better of the two forms:
+    # converged first, then the lower cost), the file form's base parameters and z say
+    # nothing: NaN.
+    use_points = jnp.zeros(2, bool)
+    if form is not None:
+        inputs = (
+            jnp.stack([data["readings"], data["clean_q"]]),
+            jnp.stack([data["targets"], data["clean_targets"]]),
+            retry,
+        )
+        p_status, p_iterations, p_cost, p_x = (
+            jax.lax.map(lambda a: solve_points(*a), inputs)
+            if sequential
+            else jax.vmap(solve_points)(*inputs)
+        )
+        converged_f, converged_p = status == CONVERGED, p_status == CONVERGED
+        use_points = retry & (
+            (converged_p & ~converged_f) | ((converged_p == converged_f) & (p_cost < both.cost))
+        )
+        status = jnp.where(use_points, p_status, status)
+        iterations = iterations + jnp.where(retry, p_iterations, 0)
     solution = jax.tree.map(lambda a: a[0], both)
     reference = both.x[1]
     x_est = x_both[0]
@@ -169,7 +233,7 @@ def trial(
     # The reference must fit its noise-free data exactly (RMS below 1e-8): one that stopped in
     # another local minimum says nothing about the noise.
     clean_rms = jnp.sqrt(2.0 * both.cost[1] / both.residuals.shape[-1])
-    z_rms = jnp.where(clean_rms < 1e-8, jnp.sqrt(jnp.mean(z**2)), jnp.nan)
+    z_rms = jnp.where((clean_rms < 1e-8) & ~jnp.any(use_points), jnp.sqrt(jnp.mean(z**2)), jnp.nan)
 
     est_params = x_est[n_unknowns:]
     true_q, held_q, held_labels = data["true_q"], data["held_q"], data["held_labels"]
@@ -179,12 +243,19 @@ def trial(
         )
     )
     held_est = _points(structure, est_params, held_q)
+    est_unknowns = x_est[:n_unknowns]
+    if form is not None:
+        held_points = _points(form.structure, p_x[0][n_unknowns:], held_q)
+        held_est = jnp.where(use_points[0], held_points, held_est)
+        est_unknowns = jnp.where(use_points[0], p_x[0][:n_unknowns], est_unknowns)
     if kind in (POSITION, POSE):
         final = jnp.sqrt(
             jnp.mean(jnp.sum((held_est - _points(structure, real, held_q)) ** 2, axis=1))
         )
     elif kind == PLANE:
-        est_normals, est_offsets = _plane_geometry(problem.terms[0], x_est[:n_unknowns])
+        # The point form's term has the same planes and charts (its nominal points are the
+        # file form's), so its unknowns read the same way.
+        est_normals, est_offsets = _plane_geometry(problem.terms[0], est_unknowns)
         distance = jnp.sum(est_normals[held_labels] * held_est, axis=1) - est_offsets[held_labels]
         final = jnp.sqrt(jnp.mean(distance**2))
     else:
@@ -204,10 +275,11 @@ def trial(
     true_base = true_full[kept] + regroup @ (real[dropped] - nominal[dropped])
     idx = jnp.asarray(robot_kept)
     base_error = jnp.max(jnp.abs(solution.x[idx] - true_base[idx]))
+    base_error = jnp.where(use_points[0], jnp.nan, base_error)
     return dict(
         data_ok=data["enough"],
-        status=jnp.where(folded[0], DEGENERATE, solution.status),
-        iterations=solution.iterations,
+        status=status[0],
+        iterations=iterations[0],
         initial_error=initial_error,
         final_rms=final,
         base_error=base_error,
