@@ -6,9 +6,12 @@
    joint space (methods 1 and 2), or groups pulled onto common points (point method); probe
    or sensor noise, then encoder noise;
 3. calibrate over the method's structural identifiable set (`Problem.restrict`, `solve_base`:
-   the same core as `jaxcal calibrate`);
+   the same core as `jaxcal calibrate`), for planar data with LM by the robust solve of
+   `_basin` (the study's ``strategy``, as `jaxcal calibrate --strategy`);
 4. score on held-out data of the same real robot: plane distance, position error or group
-   spread; the initial error (median position error of the data configurations); the error of
+   spread; the shape of the calibrated robot against the truth's (held-out terminal points
+   after the best similarity: plane data are fitted exactly by robots folded onto the plane
+   too); the initial error (median position error of the data configurations); the error of
    the identified base parameters against the truth's base parameters (regrouping relations);
    and, with noise, the estimate minus the noise-free estimate of the same trial in units of the
    predicted standard deviation (the basis of ``std_ratio``).
@@ -22,13 +25,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._basin import DEGENERATE, RobustPlan, fit_is_plausible, random_readings, robust_solve
 from ._measurements import PLANE, POINT, POSE, POSITION, Term, _plane_geometry
 from ._methods import get_method
 from ._planes import traced_fit
 from ._problem import Problem, solve_base
+from ._robot import RobotStructure
 from ._sampling import _points
 from ._simulate import simulate_traced
-from ._solvers import parameter_covariance
+from ._solvers import CONVERGED, MAX_ITERATIONS, parameter_covariance
+
+
+@dataclasses.dataclass(frozen=True)
+class PointForm:
+    """The robot with its frame tools written as points (`_robot.with_point_tools`) and its
+    own structural base set and robust plan: the second try of a trial, as `calibrate`
+    identifies the tools as points when the file's form does not end well."""
+
+    structure: RobotStructure
+    nominal: tuple[float, ...]
+    kept: tuple[int, ...]
+    plan: RobustPlan
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +61,8 @@ class Setup:
     charts: tuple[str, ...]
     plane_ids: tuple[int, ...]
     regroup_dropped: tuple[int, ...]
+    plan: RobustPlan | None = None  # the robust solve's plan (None: the plain solve)
+    point_form: PointForm | None = None  # the second try (robust solves of frame tools only)
 
 
 def _initial_planes(points, labels, n_planes, charts):
@@ -122,8 +141,46 @@ def trial(
     def problem_for(joints, targets):
         return _problem_for(setup, structure, nominal, planes_true, joints, targets, labels)
 
+    kept = jnp.asarray(setup.kept)
+    qr = random_readings(low, high)
+    restarts = jax.random.fold_in(key, 7)
+
     def solve(problem, x_full):
-        return solve_base(problem.restrict(setup.kept, x_full), options, setup.solver)
+        """(Solution over the base set, the whole final vector, folded, retry): retry when a
+        robust search ended with a fit unlike the truth's (`calibrate`'s test)."""
+        if setup.plan is not None:
+            solution, x, info = robust_solve(
+                setup.plan, problem, x_full, qr, options, restarts, setup.solver
+            )
+            good = fit_is_plausible(
+                solution.cost, solution.cost_initial, solution.status, problem.n_rows
+            )
+            retry = info["searched"] & ~(good & ~info["folded"])
+            return solution, x, info["folded"], retry
+        solution = solve_base(problem.restrict(setup.kept, x_full), options, setup.solver)
+        return solution, x_full.at[kept].set(solution.x), jnp.asarray(False), jnp.asarray(False)
+
+    form = setup.point_form
+
+    def solve_points(joints, targets, retry):
+        """The point form's robust solve of the same data when ``retry``: (status, iterations,
+        cost, whole final vector of the point form)."""
+        nominal_p = jnp.asarray(form.nominal)
+        problem_p, x_p = _problem_for(
+            setup, form.structure, nominal_p, planes_true, joints, targets, labels
+        )
+
+        def run():
+            solution, x, info = robust_solve(
+                form.plan, problem_p, x_p, qr, options, restarts, setup.solver
+            )
+            status = jnp.where(info["folded"], DEGENERATE, solution.status)
+            return status, solution.iterations, solution.cost, x
+
+        def skip():
+            return jnp.asarray(MAX_ITERATIONS), jnp.asarray(0), jnp.asarray(jnp.inf), x_p
+
+        return jax.lax.cond(retry, run, skip)
 
     # The noisy data and their noise-free twin (the same real robot and configurations), solved
     # side by side as a batch of two: the clean estimate is what the noisy one scatters around.
@@ -133,11 +190,35 @@ def trial(
         (problem, x_full0),
         problem_for(data["clean_q"], data["clean_targets"]),
     )
-    both = jax.lax.map(lambda a: solve(*a), pair) if sequential else jax.vmap(solve)(*pair)
+    both, x_both, folded, retry = (
+        jax.lax.map(lambda a: solve(*a), pair) if sequential else jax.vmap(solve)(*pair)
+    )
+    status = jnp.where(folded, DEGENERATE, both.status)
+    iterations = both.iterations
+    # With the point form's answer kept (as `calibrate` keeps the better of the two forms:
+    # converged first, then the lower cost), the file form's base parameters and z say
+    # nothing: NaN.
+    use_points = jnp.zeros(2, bool)
+    if form is not None:
+        inputs = (
+            jnp.stack([data["readings"], data["clean_q"]]),
+            jnp.stack([data["targets"], data["clean_targets"]]),
+            retry,
+        )
+        p_status, p_iterations, p_cost, p_x = (
+            jax.lax.map(lambda a: solve_points(*a), inputs)
+            if sequential
+            else jax.vmap(solve_points)(*inputs)
+        )
+        converged_f, converged_p = status == CONVERGED, p_status == CONVERGED
+        use_points = retry & (
+            (converged_p & ~converged_f) | ((converged_p == converged_f) & (p_cost < both.cost))
+        )
+        status = jnp.where(use_points, p_status, status)
+        iterations = iterations + jnp.where(retry, p_iterations, 0)
     solution = jax.tree.map(lambda a: a[0], both)
     reference = both.x[1]
-    kept = jnp.asarray(setup.kept)
-    x_est = x_full0.at[kept].set(solution.x)
+    x_est = x_both[0]
     cov, _ = parameter_covariance(solution, problem.dof_used)
     std = jnp.sqrt(jnp.maximum(jnp.diagonal(cov), 0.0))
     noisy = (sensor > 0) | (joint_noise > 0)
@@ -152,7 +233,7 @@ def trial(
     # The reference must fit its noise-free data exactly (RMS below 1e-8): one that stopped in
     # another local minimum says nothing about the noise.
     clean_rms = jnp.sqrt(2.0 * both.cost[1] / both.residuals.shape[-1])
-    z_rms = jnp.where(clean_rms < 1e-8, jnp.sqrt(jnp.mean(z**2)), jnp.nan)
+    z_rms = jnp.where((clean_rms < 1e-8) & ~jnp.any(use_points), jnp.sqrt(jnp.mean(z**2)), jnp.nan)
 
     est_params = x_est[n_unknowns:]
     true_q, held_q, held_labels = data["true_q"], data["held_q"], data["held_labels"]
@@ -162,12 +243,19 @@ def trial(
         )
     )
     held_est = _points(structure, est_params, held_q)
+    est_unknowns = x_est[:n_unknowns]
+    if form is not None:
+        held_points = _points(form.structure, p_x[0][n_unknowns:], held_q)
+        held_est = jnp.where(use_points[0], held_points, held_est)
+        est_unknowns = jnp.where(use_points[0], p_x[0][:n_unknowns], est_unknowns)
     if kind in (POSITION, POSE):
         final = jnp.sqrt(
             jnp.mean(jnp.sum((held_est - _points(structure, real, held_q)) ** 2, axis=1))
         )
     elif kind == PLANE:
-        est_normals, est_offsets = _plane_geometry(problem.terms[0], x_est[:n_unknowns])
+        # The point form's term has the same planes and charts (its nominal points are the
+        # file form's), so its unknowns read the same way.
+        est_normals, est_offsets = _plane_geometry(problem.terms[0], est_unknowns)
         distance = jnp.sum(est_normals[held_labels] * held_est, axis=1) - est_offsets[held_labels]
         final = jnp.sqrt(jnp.mean(distance**2))
     else:
@@ -175,6 +263,9 @@ def trial(
         sums = jax.ops.segment_sum(held_est, held_labels, num_segments=groups)
         means = sums / setup.group_size
         final = jnp.sqrt(jnp.mean(jnp.sum((held_est - means[held_labels]) ** 2, axis=1)))
+    # Every equivalent robot (another representative of the truth) scores ~0 here; a robot
+    # folded onto the plane or shrunk to a point scores its whole extent.
+    shape = shape_error(held_est, _points(structure, real, held_q))
     # Base parameters of the truth (regrouping relations, robot parameters only): dropped
     # parameters stay at nominal in the model, so the base parameters it estimates are the
     # truth's kept values plus the regrouped deviations of its dropped ones.
@@ -184,15 +275,29 @@ def trial(
     true_base = true_full[kept] + regroup @ (real[dropped] - nominal[dropped])
     idx = jnp.asarray(robot_kept)
     base_error = jnp.max(jnp.abs(solution.x[idx] - true_base[idx]))
+    base_error = jnp.where(use_points[0], jnp.nan, base_error)
     return dict(
         data_ok=data["enough"],
-        status=solution.status,
-        iterations=solution.iterations,
+        status=status[0],
+        iterations=iterations[0],
         initial_error=initial_error,
         final_rms=final,
         base_error=base_error,
         z_rms=z_rms,
+        shape_error=shape,
     )
+
+
+def shape_error(estimated, true):
+    """RMS of true - (s R estimated + t) over points (N, 3) for the best similarity (s, R, t):
+    the orthogonal Procrustes problem with scaling (Umeyama 1991, without the reflection
+    correction: R orthogonal, so a mirror image counts as the same shape). With centred
+    point sets A, B and the SVD A^T B = U S V^T, R = U V^T and s = trace(S) / |A|^2."""
+    a = estimated - jnp.mean(estimated, axis=0)
+    b = true - jnp.mean(true, axis=0)
+    u, singular, vt = jnp.linalg.svd(a.T @ b)
+    scale = jnp.sum(singular) / jnp.maximum(jnp.sum(a**2), 1e-300)
+    return jnp.sqrt(jnp.mean(jnp.sum((scale * a @ u @ vt - b) ** 2, axis=1)))
 
 
 def regroup_matrix(names, ident, kept, n_unknowns) -> tuple[np.ndarray, tuple[int, ...]]:
