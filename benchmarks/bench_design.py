@@ -115,6 +115,24 @@ def measure_cli(k: int = 40) -> dict:
     }
 
 
+def run(h, bench_data, args) -> None:
+    """run.py's "design" section: the library rows (compile included in the first call), then
+    the command line in a fresh process (the issue's target: 40 plane touches under 20 s)."""
+    h.section("design: 40 configurations, PUMA 560 (jaxcal.design; the CLI, fresh process)",
+              "design")  # fmt: skip
+    for row in measure(40, repeats=1 if h.quick else 3):
+        row["section"] = "design"
+        row["notes"] = (
+            f"first call {row['compile_included_seconds']:.2f} s; {row['n_candidates']} "
+            f"candidates, {row['steps']} optax steps"
+        )
+        h.adopt(row)
+    row = measure_cli(40)
+    row["section"] = "design"
+    row["notes"] = f"exit status {row['status']}"
+    h.adopt(row)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", default=str(HERE / "results" / "bench_design.json"))

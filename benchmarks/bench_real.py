@@ -70,3 +70,41 @@ def run(h, bench_data, args) -> None:
         ]
     sizes = (1000,) if h.quick else (100, 1000, 3000)
     bench(h, sizes, variants, np.random.default_rng(7))
+    measured_panda(h)
+
+
+def measured_panda(h) -> None:
+    """The measured data bundled with jaxcal (a Franka Panda of the MUKCa data, MIT licence):
+    a ball on the flange seated by hand in two sockets 50 mm apart, the point method with the
+    socket distance and a prior, exactly as `jaxcal demo` runs it; scored on the other tool
+    position, which the fit never saw."""
+    from jaxcal._bundled import bundled_path, bundled_robot_path
+    from jaxcal._data import load_data
+    from jaxcal._demo import PANDA_PRIOR, PANDA_TEST, PANDA_TRAIN, SOCKETS
+
+    robot = jaxcal.load_robot(bundled_robot_path("panda_mukca"))
+    method = jaxcal.get_method("point")
+    context = jaxcal.Context(distances=SOCKETS)
+
+    def term(name):
+        data = load_data(bundled_path("data", "mukca", name), robot, "point")
+        return method.build_term(robot, data, context)
+
+    train, test = term(PANDA_TRAIN), term(PANDA_TEST)
+    prior = jaxcal.PriorSpec(length=PANDA_PRIOR[0], angle=PANDA_PRIOR[1])
+    out = {}
+
+    def run():
+        out["result"] = jaxcal.calibrate(robot, train, prior=prior)
+
+    first, seconds, reps = h.measure(run, min_repeats=3, min_seconds=0.5)
+    result = out["result"]
+    held_out = jaxcal.validate(result.robot, test)["mean"]
+    h.add(
+        "calibrate", "panda_mukca", "point", train.n_configs, seconds, first - seconds,
+        detail="measured, distance, prior", solver="lm", repeats=reps, status=result.status,
+        iterations=result.iterations, rms_after=result.rms_after, held_out_mean_m=held_out,
+        notes=f"{result.status}, {result.iterations} it, rms {result.rms_after:.2g} m; "
+        f"held out ({PANDA_TEST}, {test.n_configs} configurations) mean ball error "
+        f"{held_out * 1e3:.2f} mm",
+    )  # fmt: skip

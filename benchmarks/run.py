@@ -26,7 +26,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 SECTION_NAMES = (
     "dgm", "observation", "identifiable", "calibrate", "real", "peers", "sweep", "memory",
-    "axes", "distributed",
+    "axes", "distributed", "design",
 )  # fmt: skip
 # --tuned: two process settings made in the environment before NumPy and JAX load (the child
 # processes inherit them).

@@ -65,6 +65,9 @@ TARGETS = (
            {"section": "sweep", "default": True}, "trials_per_second", 400.0, better="higher",
            unit="trials/s", issue="16",
            baseline=("numpy_sweep", {"section": "sweep"}), baseline_key="trials_per_second"),
+    Target("jaxcal design, 40 plane touches, fresh process (compile included): seconds",
+           "design_cli", {"section": "design", "status": 0}, "seconds", 20.0, unit="s",
+           issue="13"),
 )  # fmt: skip
 
 
@@ -147,6 +150,18 @@ TABLE = (
               ("calibrate", {"robot": "irb120_like", "n_configs": 1000,
                              "detail": "lm, 3 point tools, no prior"}),
               lambda r: f"{r['seconds'] * 1e3:.3g} ms (compile {r['compile_seconds']:.2g} s)"),
+    TableLine("Panda, measured (MUKCa), point + 50 mm distance + prior, 32 configurations",
+              ("calibrate", {"robot": "panda_mukca", "detail": "measured, distance, prior"}),
+              lambda r: f"{r['seconds'] * 1e3:.3g} ms (compile {r['compile_seconds']:.2g} s; "
+              f"held out {r['held_out_mean_m'] * 1e3:.2f} mm)"),
+    TableLine("design, 40 plane touches (library, first call / warm)",
+              ("design", {"method": "plane-known"}),
+              lambda r: f"{r['compile_included_seconds']:.3g} s / {r['seconds']:.3g} s"),
+    TableLine("design, 40 configurations, position (first call / warm)",
+              ("design", {"method": "position"}),
+              lambda r: f"{r['compile_included_seconds']:.3g} s / {r['seconds']:.3g} s"),
+    TableLine("jaxcal design, 40 plane touches, fresh process", ("design_cli", {}),
+              lambda r: f"{r['seconds']:.3g} s", target=TARGETS[13].text),
     TableLine("study over 2 processes x 1 core (jax.distributed)",
               ("distributed", {"detail": "2 processes x 1 core"}), _trials,
               ("distributed", {"detail": "1 process x 2 cores"}),

@@ -35,6 +35,7 @@ trials = 4
 held_out = 12
 chunk = 2
 seed = 3
+strategy = "plain"
 """
 
 WORKER = """

@@ -282,6 +282,7 @@ def study_summary() -> list[dict]:
                     "final_rms_m": float(cell.noise * rng.uniform(0.8, 1.2)),
                     "base_error_max": float(rng.uniform(0, 1e-5)),
                     "z_rms": float(rng.uniform(0.8, 1.2)),
+                    "shape_error_m": float(rng.uniform(0, 1e-6)),
                 }
             )
     return summarise(cells, rows)

@@ -129,14 +129,15 @@ def test_pose_rows_in_joints_and_measurements(get_robot, sample_joints):
         return pose_rows(structure, robot.params, jnp.asarray(q).T, None, targets).ravel()
 
     for fn, x in ((by_joints, jnp.asarray(q)), (by_targets, jnp.asarray(poses))):
-        forward = np.asarray(jax.jacfwd(fn)(x)).reshape(-1, x.size)
-        reverse = np.asarray(jax.jacrev(fn)(x)).reshape(-1, x.size)
+        # jitted: traced once each, instead of dispatched op by op (40 s -> a few)
+        forward = np.asarray(jax.jit(jax.jacfwd(fn))(x)).reshape(-1, x.size)
+        reverse = np.asarray(jax.jit(jax.jacrev(fn))(x)).reshape(-1, x.size)
 
         def central(step, fn=fn, x=x):
             step = step.reshape(x.shape)
             return (fn(x + step) - fn(x - step)) / (2 * FD_STEP)
 
-        diffs = jax.vmap(central)(FD_STEP * np.eye(x.size)).T
+        diffs = jax.jit(jax.vmap(central))(FD_STEP * np.eye(x.size)).T
         np.testing.assert_allclose(reverse, forward, rtol=1e-11, atol=1e-11)
         np.testing.assert_allclose(np.asarray(diffs), forward, rtol=1e-6, atol=1e-7)
 

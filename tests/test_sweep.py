@@ -25,12 +25,17 @@ trials = 4
 held_out = 12
 chunk = {chunk}
 seed = 3
+strategy = "{strategy}"
 """
 
 
-def _study(tmp_path, chunk=2, name="study.toml"):
+def _study(tmp_path, chunk=2, name="study.toml", strategy="plain"):
+    """The small study; the plain strategy where only the sweep's machinery is under test
+    (chunks, resumption, devices: its trials compile in a fraction of the robust ones')."""
     path = tmp_path / name
-    path.write_text(STUDY.format(robot=ROOT / "configs" / "puma560.toml", chunk=chunk))
+    path.write_text(
+        STUDY.format(robot=ROOT / "configs" / "puma560.toml", chunk=chunk, strategy=strategy)
+    )
     return path
 
 
@@ -96,6 +101,24 @@ def test_outputs_and_summary_keys(first_run):
     assert summary == cells
 
 
+def test_robust_strategy_in_the_traced_trial(tmp_path):
+    """The default strategy of a study (the robust planar solve, `_basin`, inside the traced
+    trial): trials from the nominal's neighbourhood converge to the noise with the plain pass
+    kept, and the shape check passes."""
+    path = _study(tmp_path, strategy="robust")
+    path.write_text(
+        path.read_text()
+        .replace('"plane-known", "position"', '"plane-known"')
+        .replace("trials = 4", "trials = 2")
+    )
+    study = load_study(path)
+    assert study.strategy == "robust"
+    (cell,) = run_study(study, tmp_path / "out", quiet=True)
+    assert cell["converged_rate"] == 1.0 and cell["final_rms_median_m"] < 1e-4
+    rows = _rows(tmp_path / "out")
+    assert all(float(r["shape_error_m"]) < 1e-3 for r in rows)
+
+
 def test_chunking_and_resuming_give_the_same_rows(first_run, tmp_path):
     tmp, out, _ = first_run
     reference = _rows(out)
@@ -147,7 +170,9 @@ def test_a_robot_edited_between_runs_is_not_mixed(tmp_path):
     robot = tmp_path / "robot.toml"
     robot.write_text((ROOT / "configs" / "puma560.toml").read_text())
     study = tmp_path / "study.toml"
-    text = STUDY.format(robot=robot, chunk=2).replace('"plane-known", "position"', '"position"')
+    text = STUDY.format(robot=robot, chunk=2, strategy="plain").replace(
+        '"plane-known", "position"', '"position"'
+    )
     study.write_text(text.replace("trials = 4", "trials = 2"))
     out = tmp_path / "out"
     run_study(load_study(study), out, quiet=True)
