@@ -17,8 +17,12 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/jaxcal demo
 
+# Two pytest workers (pytest-xdist), a test file each at a time: the suite is dominated by
+# XLA compilation, which is single-threaded, so two workers use both cores of a 2-core machine.
+TEST_WORKERS ?= 2
+
 test: setup
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 # The benchmarks (benchmarks/README.md): full (~10 min) and quick (~1.5 min) runs, each target
 # with PASS/MISS and the NumPy baseline of the same run beside it.

@@ -808,17 +808,19 @@ def _calibrate_robot(
     status, message = solver_status, STATUS_MESSAGES.get(status_code, "")
     plausibility = plausible if plausible is not None else Plausibility()
     kept_set = set(kept)
+    # On the host once: indexing a device array element by element costs a dispatch each.
+    x_start, x_final = np.asarray(x0), np.asarray(x_final)
     moved = tuple(
         names[i]
         for i in range(problem.n_unknowns, len(names))
-        if i not in kept_set and abs(float(x_final[i]) - float(x0[i])) > 1e-12
+        if i not in kept_set and abs(float(x_final[i]) - float(x_start[i])) > 1e-12
     )
     # The plausibility bounds cover every robot parameter the solve moved: the base set and
     # the non-identifiable parameters a robust solve had to move.
     checked = [i for i in kept if i >= problem.n_unknowns] + [names.index(n) for n in moved]
     implausible = plausibility.check(
         [names[i] for i in checked],
-        [float(x0[i]) for i in checked],
+        [float(x_start[i]) for i in checked],
         [float(x_final[i]) for i in checked],
         prior_kept,
     )
