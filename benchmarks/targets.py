@@ -150,7 +150,7 @@ TABLE = (
               ("calibrate", {"robot": "irb120_like", "n_configs": 1000,
                              "detail": "lm, 3 point tools, no prior"}),
               lambda r: f"{r['seconds'] * 1e3:.3g} ms (compile {r['compile_seconds']:.2g} s)"),
-    TableLine("Panda, measured (MUKCa), point + 50 mm distance + prior, 32 configurations",
+    TableLine("Panda, measured (MUKCa), point + 50 mm distance + prior, front.csv",
               ("calibrate", {"robot": "panda_mukca", "detail": "measured, distance, prior"}),
               lambda r: f"{r['seconds'] * 1e3:.3g} ms (compile {r['compile_seconds']:.2g} s; "
               f"held out {r['held_out_mean_m'] * 1e3:.2f} mm)"),
