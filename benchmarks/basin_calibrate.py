@@ -17,7 +17,6 @@ error is the terminal point's distance to its true position over the data config
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -103,10 +102,9 @@ def main(argv=None) -> int:
                 f"(max {cell['seconds_max']:.1f} s)",
                 flush=True,
             )
-    path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(cells, indent=1) + "\n")
-    print(f"wrote {path}")
+    from harness import write_json_rows
+
+    print(f"wrote {write_json_rows(Path(args.json), cells)}")
     return 0
 
 

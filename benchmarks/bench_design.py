@@ -22,7 +22,6 @@ import os
 os.environ.setdefault("JAXCAL_CACHE_DIR", "off")  # honest compile times
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import resource  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -164,10 +163,9 @@ def main(argv=None) -> int:
             f"{'' if compile_s is None else f'{compile_s:9.3f}':>9} "
             f"{'' if cold is None else f'{cold:9.3f}':>9}"
         )
-    path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(rows, indent=2) + "\n")
-    print(f"wrote {path}")
+    from harness import write_json_rows
+
+    print(f"wrote {write_json_rows(Path(args.json), rows)}")
     return 0
 
 

@@ -393,6 +393,13 @@ def replace_between_markers(text: str, table: str) -> str:
     return text[: begin + len(TABLE_BEGIN)] + "\n" + table + text[end:]
 
 
+def write_json_rows(path: Path, rows) -> Path:
+    """A standalone benchmark's rows as JSON at ``path`` (its folder made), atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps(rows, indent=1, default=json_default) + "\n")
+    return path
+
+
 def write_atomic(path: Path, text: str) -> None:
     """Write via a temporary file in the same folder and rename it into place."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

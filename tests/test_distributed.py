@@ -18,25 +18,12 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from small_study import study_text
 
 import jaxcal
 
 ROOT = Path(__file__).resolve().parents[1]
 
-STUDY = """
-robot = "{robot}"
-methods = ["plane-known", "position"]
-solvers = ["lm"]
-error_levels = [0.002]
-noise = [[1e-5, 1e-5]]
-n_configs = [30]
-planes = ["0.3,0.2,-1.5"]
-trials = 4
-held_out = 12
-chunk = 2
-seed = 3
-strategy = "plain"
-"""
 
 WORKER = """
 import sys
@@ -111,7 +98,7 @@ def test_two_processes_give_the_same_trials_as_one(tmp_path):
     assert [out.strip().splitlines()[-1] for _, out, _ in probe] == ["[0, 1]", "[0, 1]"]
 
     study = tmp_path / "study.toml"
-    study.write_text(STUDY.format(robot=ROOT / "configs" / "puma560.toml"))
+    study.write_text(study_text())
     one = tmp_path / "one"
     jaxcal.run_study(jaxcal.load_study(study), one, quiet=True)
     # Each process gets its own --out, so that a write by process 1 would show.

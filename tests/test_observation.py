@@ -12,6 +12,7 @@ import jax
 import numpy as np
 import numpy_oracle as oracle
 import pytest
+from derivative_checks import central_differences, jacobian_rev
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -19,21 +20,6 @@ from hypothesis.extra.numpy import arrays
 import jaxcal
 
 N_CONFIGS = 8  # one shape for every problem of a robot and method: one compile each
-FD_STEP = 1e-6
-
-
-@jax.jit
-def jacobian_rev(problem, x):
-    return jax.jacrev(problem.residuals)(x)
-
-
-@jax.jit
-def central_differences(problem, x):
-    """(r(x + h e_i) - r(x - h e_i)) / 2h for every i, as one batched evaluation."""
-    steps = FD_STEP * np.eye(x.shape[0])
-    plus = jax.vmap(problem.residuals)(x + steps)
-    minus = jax.vmap(problem.residuals)(x - steps)
-    return ((plus - minus) / (2 * FD_STEP)).T
 
 
 @jax.jit

@@ -13,11 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from derivative_checks import FD_STEP, central_differences, jacobian_rev
 
 import jaxcal
 from jaxcal._so3 import exp_so3, left_jacobian_inverse_entries, log_so3
 
-FD_STEP = 1e-6
 # Orientation errors of the measured poses, rad: small, large, and close to a half turn
 # (the log is continuous below pi, so differences of a 1e-6 step stay on one side).
 ANGLES = (1e-9, 0.3, 2.0, 3.0, np.pi - 1e-3, np.pi - 1e-5)
@@ -63,24 +63,12 @@ def _problem(robot, q, poses, tools=None):
     return jaxcal.Problem(robot.structure, (jaxcal.pose_term(robot, q, poses, tools=tools),))
 
 
-@jax.jit
-def _reverse(problem, x):
-    return jax.jacrev(problem.residuals)(x)
-
-
-@jax.jit
-def _differences(problem, x):
-    steps = FD_STEP * np.eye(x.shape[0])
-    plus = jax.vmap(problem.residuals)(x + steps)
-    minus = jax.vmap(problem.residuals)(x - steps)
-    return ((plus - minus) / (2 * FD_STEP)).T
-
-
 def _check(problem, x):
     forward = np.asarray(jaxcal.observation_matrix(problem, x))
     scale = np.abs(forward).max()
-    np.testing.assert_allclose(_reverse(problem, x), forward, rtol=1e-11, atol=1e-11 * scale)
-    np.testing.assert_allclose(_differences(problem, x), forward, rtol=1e-6, atol=1e-7 * scale)
+    np.testing.assert_allclose(jacobian_rev(problem, x), forward, rtol=1e-11, atol=1e-11 * scale)
+    differences = central_differences(problem, x)
+    np.testing.assert_allclose(differences, forward, rtol=1e-6, atol=1e-7 * scale)
     return forward
 
 

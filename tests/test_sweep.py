@@ -8,34 +8,16 @@ import sys
 from pathlib import Path
 
 import pytest
+from small_study import study_text
 
 from jaxcal._sweep import load_study, run_study
 
 ROOT = Path(__file__).resolve().parents[1]
 
-STUDY = """
-robot = "{robot}"
-methods = ["plane-known", "position"]
-solvers = ["lm"]
-error_levels = [0.002]
-noise = [[1e-5, 1e-5]]
-n_configs = [30]
-planes = ["0.3,0.2,-1.5"]
-trials = 4
-held_out = 12
-chunk = {chunk}
-seed = 3
-strategy = "{strategy}"
-"""
-
 
 def _study(tmp_path, chunk=2, name="study.toml", strategy="plain"):
-    """The small study; the plain strategy where only the sweep's machinery is under test
-    (chunks, resumption, devices: its trials compile in a fraction of the robust ones')."""
     path = tmp_path / name
-    path.write_text(
-        STUDY.format(robot=ROOT / "configs" / "puma560.toml", chunk=chunk, strategy=strategy)
-    )
+    path.write_text(study_text(chunk=chunk, strategy=strategy))
     return path
 
 
@@ -170,9 +152,7 @@ def test_a_robot_edited_between_runs_is_not_mixed(tmp_path):
     robot = tmp_path / "robot.toml"
     robot.write_text((ROOT / "configs" / "puma560.toml").read_text())
     study = tmp_path / "study.toml"
-    text = STUDY.format(robot=robot, chunk=2, strategy="plain").replace(
-        '"plane-known", "position"', '"position"'
-    )
+    text = study_text(robot=robot).replace('"plane-known", "position"', '"position"')
     study.write_text(text.replace("trials = 4", "trials = 2"))
     out = tmp_path / "out"
     run_study(load_study(study), out, quiet=True)
