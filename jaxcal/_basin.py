@@ -60,7 +60,7 @@ import numpy as np
 
 from ._kinematics import _tool_point, terminal_xyz
 from ._measurements import PLANE, _plane_geometry, terminal_points
-from ._methods import synthetic_term
+from ._methods import analysis_configs, synthetic_term
 from ._observation import observation_matrix
 from ._planes import chart_unknowns, tls_plane
 from ._problem import Problem, solve_base
@@ -158,8 +158,6 @@ def scale_is_gauge(robot, problem: Problem, free, scale, seed: int = 0) -> bool:
     the constraints for the nominal robot, `_methods.synthetic_term`) over ``free`` keeps its
     rank when restricted to the constraint. False for prismatic joints, whose readings are
     lengths the scaling does not touch."""
-    from ._calibrate import analysis_configs  # the module that imports this one
-
     rng = np.random.default_rng(seed + 1)
     n_configs = analysis_configs(robot)
     synthetic = Problem(

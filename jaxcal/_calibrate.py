@@ -28,7 +28,7 @@ import numpy as np
 from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, robust_host
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
 from ._measurements import PLANE, Term, configuration_sizes
-from ._methods import plane_starts, synthetic_term
+from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._observation import observation_matrix
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
@@ -55,11 +55,6 @@ FLAG_RELATIVE_STD = 0.5
 # the estimate moves by less than NOISE_TOL (relative).
 _NOISE_ROUNDS = 12
 _NOISE_TOL = 0.01
-
-
-def analysis_configs(robot: Robot) -> int:
-    """Default number of random configurations for a rank analysis: ample rows."""
-    return max(60, 2 * (robot.structure.n_params + 6))
 
 
 def structural_identifiability(

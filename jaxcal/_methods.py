@@ -228,6 +228,11 @@ def _tools_of(like: Term, n: int) -> np.ndarray:
     return np.resize(used, n).astype(np.int32)
 
 
+def analysis_configs(robot: Robot) -> int:
+    """Default number of random configurations for a rank analysis: ample rows."""
+    return max(60, 2 * (robot.structure.n_params + 6))
+
+
 def synthetic_term(robot: Robot, like: Term, n_configs: int, rng: np.random.Generator) -> Term:
     """A term of the same kind, planes, tools and known distances as ``like``, at random
     configurations that satisfy its constraint for ``robot`` (planes truly touched, groups

@@ -31,7 +31,7 @@ from props_support import (
 )
 
 import jaxcal
-from jaxcal._calibrate import analysis_configs
+from jaxcal._methods import analysis_configs
 
 _SMALL = dict(length=1.0, angle=100.0, extremes=False, ranges=False)
 
