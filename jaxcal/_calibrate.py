@@ -835,13 +835,14 @@ def _calibrate_robot(
             f"{e['name']} by {e['change']:+.3g} (bound {e['bound']:.3g})" for e in implausible[:6]
         )
         more = " ..." if len(implausible) > 6 else ""
-        if search is not None and search["searched"] and search["fit_plausible"]:
-            # The robust search reached a fit at the noise floor this far from nominal: the
-            # verdict is about the size of the change, which the user must confirm.
+        if search is not None and search["fit_plausible"]:
+            # The robust solve (its plain pass or its search) reached a fit at the noise floor
+            # this far from nominal: the verdict is about the size of the change, which the
+            # user must confirm.
             message = (
                 f"implausible: the estimate moves {listed}{more} from nominal, with a fit at "
-                "the noise floor (the robust solve's search found it from a start this far "
-                "off): the real robot is far from its nominal model, or the data admit "
+                "the noise floor (the robust solve found it from a start this far off): the "
+                "real robot is far from its nominal model, or the data admit "
                 "another robot. If the change is real, rerun with --plausible off "
                 "(Plausibility(enabled=False)) to accept it; otherwise give a nominal robot "
                 "closer to the real one, a prior (--prior), or data of another kind"

@@ -226,6 +226,20 @@ def test_robust_keeps_the_plain_answer_near_the_nominal():
     assert robust.status == plain.status == "converged"
 
 
+def test_far_truth_reached_by_the_plain_pass_is_flagged_as_far_not_as_degenerate():
+    """A real robot centimetres off nominal whose plain pass already fits exactly: the
+    verdict (implausible, outputs written) names the size of the change and how to accept it,
+    not a degenerate valley, because the fit passes the robust solve's own test."""
+    robot, real, term, _ = _case("plane-known", 0.03, 3)
+    result = jaxcal.calibrate(robot, term)
+    held, _ = _held_out(real, result)
+    assert result.search is not None and not result.search["searched"]
+    assert result.search["fit_plausible"] and held < 1e-9
+    assert result.status == "implausible"
+    assert "far from its nominal model" in result.message
+    assert "--plausible off" in result.message and "degenerate valley" not in result.message
+
+
 def test_robust_is_for_planar_data_with_lm_only(far_known):
     robot, _, term, _ = far_known
     q = np.random.default_rng(0).uniform(-1, 1, (40, 6))
