@@ -36,7 +36,11 @@ TUNED_ENV = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=false", "OPENBLAS_NUM_T
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer sizes; about a minute")
-    parser.add_argument("--json", help="where to write the rows (default benchmarks/results/)")
+    parser.add_argument(
+        "--json", nargs="?", const="", metavar="FILE",
+        help="where to write the rows (default, and with --json alone: benchmarks/results/); "
+        "'-' writes them to stdout and the table to stderr",
+    )  # fmt: skip
     parser.add_argument(
         "--tuned", action="store_true",
         help="run with " + ", ".join(f"{k}={v}" for k, v in TUNED_ENV.items()),
@@ -119,6 +123,12 @@ def main(argv=None) -> int:
         process, n_processes, port, study, out = args.child_distributed
         bench_distributed.child(int(process), int(n_processes), int(port), study, out)
         return 0
+    if args.json == "-":
+        import contextlib
+
+        with contextlib.redirect_stdout(sys.stderr):
+            code = run(args, harness)
+        return code
     return run(args, harness)
 
 
@@ -163,8 +173,13 @@ def run(args, harness) -> int:
     env["total_seconds"] = time.perf_counter() - h.started
     env["load_average_end"] = harness.load_average()
     stem = ("bench-quick" if args.quick else "bench") + ("-tuned" if args.tuned else "")
-    path = Path(args.json) if args.json else HERE / "results" / f"{stem}.json"
-    h.write_json(path)
+    if args.json == "-":
+        path = "stdout"
+        sys.__stdout__.write(json.dumps(h.rows, default=harness.json_default) + "\n")
+        sys.__stdout__.flush()
+    else:
+        path = Path(args.json) if args.json else HERE / "results" / f"{stem}.json"
+        h.write_json(path)
     print(
         f"\nwrote {len(h.rows)} rows to {path}; total {env['total_seconds']:.0f} s; "
         f"load average at the end {env['load_average_end']}"
