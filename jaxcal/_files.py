@@ -31,16 +31,36 @@ def read_user_file(path: str | Path, kind: str, suffix: str) -> str:
         raise ValueError(f"{path}: cannot read {kind} file ({err.strerror})") from None
 
 
+def _umask() -> int:
+    """The process's file-creation mask (read by setting it and putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _output_mode(path: Path) -> int:
+    """The permissions the written file gets: those of the file it replaces, else what
+    ``open()`` would give a new file (0o666 less the umask). A temporary file from
+    `tempfile.mkstemp` is private (0o600), which would leave every output unreadable to
+    anyone else (a web server showing the HTML report, a colleague's account)."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except OSError:
+        return 0o666 & ~_umask()
+
+
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise ValueError(f"{path}: folder {folder} does not exist; create it first")
+    mode = _output_mode(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
             handle.flush()
+            os.fchmod(handle.fileno(), mode)
             os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:

@@ -1,7 +1,9 @@
 """The command line: outputs that follow INTERFACE.md, and one-line errors with exit status 2."""
 
 import json
+import os
 import shutil
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -79,6 +81,12 @@ def test_simulate_then_calibrate_position(tmp_path, capsys):
     assert doc["status"] == "converged"
     for entry in doc["identified"].values():
         assert set(entry) >= {"nominal", "estimate", "std"}
+    # Outputs are readable as any new file would be (0o666 less the umask), not private to
+    # the writer as the atomic write's temporary file is.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    for path in (data, truth, cal, report):
+        assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask, path
     # Held-out positions of the written robot, by the NumPy oracle, against the truth file.
     calibrated, real = jaxcal.load_robot(cal), jaxcal.load_robot(truth)
     rng = np.random.default_rng(0)

@@ -331,3 +331,19 @@ def test_name_with_control_character_round_trips(tmp_path):
     assert robot.name == "two\x01axes"
     jaxcal.save_robot(robot, tmp_path / "out.toml")
     assert jaxcal.load_robot(tmp_path / "out.toml").name == robot.name
+
+
+def test_atomic_write_keeps_the_mode_of_the_file_it_replaces(tmp_path):
+    """Rewriting a file the user made group-writable (or private) keeps its permissions."""
+    import stat
+
+    from jaxcal._files import write_text_atomic
+
+    path = tmp_path / "robot.toml"
+    path.write_text("old\n")
+    for mode in (0o640, 0o664):
+        path.chmod(mode)
+        write_text_atomic(path, "new\n")
+        assert path.read_text() == "new\n"
+        assert stat.S_IMODE(path.stat().st_mode) == mode
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["robot.toml"]  # no temporary left
