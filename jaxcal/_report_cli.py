@@ -9,14 +9,10 @@ replaced only with ``--force`` and an input never is.
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
-NO_RESIDUALS_NOTE = (
-    "per-configuration residuals need a report written by 'jaxcal calibrate' of this version "
-    "(report key 'residuals'); this report has none, and recomputing them from --data is not "
-    "implemented yet"
-)
+# Methods whose per-configuration residuals `--data` recomputes (`residuals_from_data`).
+RECOMPUTABLE = ("position", "pose", "plane-known", "plane-unknown", "point")
 
 
 def add_report_command(subparsers) -> None:
@@ -38,6 +34,81 @@ def write_calibration_html(report: dict, path, command: str | None) -> None:
     from ._html import calibration_page
 
     write_text_atomic(path, calibration_page(report, command=command))
+
+
+def _report_file(doc: dict, key: str, report_path: Path) -> Path:
+    """A file the report names (``robot``, ``calibrated_robot``): as written, else beside the
+    report."""
+    name = doc.get(key)
+    if not isinstance(name, str) or not name:
+        raise ValueError(
+            f"{report_path}: report key '{key}' names no file, so --data cannot recompute the "
+            "residuals; write the report again with 'jaxcal calibrate ... --report'"
+        )
+    for candidate in (Path(name), report_path.parent / name):
+        if candidate.is_file():
+            return candidate
+    raise ValueError(
+        f"{report_path}: the {key.replace('_', ' ')} file {name} (report key '{key}') is not "
+        "found as written nor beside the report; run 'jaxcal report' where 'jaxcal calibrate' "
+        "ran"
+    )
+
+
+def residuals_from_data(doc: dict, data_path: Path, report_path: Path) -> dict:
+    """Per configuration, the residual size before (the nominal robot) and after (the
+    calibrated one) on ``data_path``, as `CalibrationResult.configuration_residuals` writes
+    them: for a report that has none. Planes: the report's (known, or identified: the
+    calibrated robot is scored against the planes it identified, the nominal one against the
+    plane fitted to its own terminal points); points: fitted to each robot's points."""
+    from ._data import load_data
+    from ._methods import Context, get_method
+    from ._planes import Plane
+    from ._robot_io import load_robot
+    from ._validate import validate
+
+    method = doc.get("method")
+    if method not in RECOMPUTABLE:
+        raise ValueError(
+            f"{report_path}: --data recomputes residuals for methods {', '.join(RECOMPUTABLE)}, "
+            f"not {method!r}; drop --data"
+        )
+    if not data_path.is_file():
+        raise ValueError(f"{data_path}: data file not found; check the path")
+    nominal = load_robot(_report_file(doc, "robot", report_path))
+    calibrated = load_robot(_report_file(doc, "calibrated_robot", report_path))
+    data = load_data(data_path, nominal, method)
+    planes = {}
+    for entry in doc.get("planes") or []:
+        try:
+            planes[int(entry["id"])] = Plane(tuple(entry["normal"]), float(entry["offset"]))
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(
+                f"{report_path}: report key 'planes' holds an entry without id, normal and "
+                "offset; write the report again with 'jaxcal calibrate ... --report'"
+            ) from None
+    spec = get_method(method)
+    if spec.kind == "plane":
+        known = {p: planes[p] for p in planes} if method == "plane-known" else {}
+        before = spec.build_term(nominal, data, Context(planes=known))
+        after = get_method("plane-known").build_term(calibrated, data, Context(planes=planes))
+    else:
+        before = spec.build_term(nominal, data, Context())
+        after = spec.build_term(calibrated, data, Context())
+    sizes_before = validate(nominal, before)["sizes"]
+    sizes_after = validate(calibrated, after)["sizes"]
+    names = nominal.structure.tool_names
+    tools = data.tools if data.tools is not None else [0] * data.n_configs
+    labelled = spec.kind in ("plane", "point")
+    return {
+        "term": [0] * data.n_configs,
+        "method": [method if spec.kind != "plane" else "plane"] * data.n_configs,
+        "configuration": list(range(data.n_configs)),
+        "label": [int(i) for i in data.ids] if labelled else [None] * data.n_configs,
+        "tool": [names[int(t)] or None for t in tools],
+        "before": sizes_before,
+        "after": sizes_after,
+    }
 
 
 def _read_json(path: Path, what: str):
@@ -86,13 +157,17 @@ def cmd_report(args) -> int:
             ) from None
     else:
         notes = []
-        if args.data:
+        if args.data and isinstance(doc, dict) and "residuals" not in doc:
+            doc = dict(doc, residuals=residuals_from_data(doc, Path(args.data), path))
+            notes.append(
+                f"Per-configuration residuals recomputed from {args.data} with the report's "
+                "nominal and calibrated robot files (the report itself has none)."
+            )
+        elif args.data:
             data = Path(args.data)
             if not data.is_file():
                 raise ValueError(f"{data}: data file not found; check the path")
-            if isinstance(doc, dict) and "residuals" not in doc:
-                notes.append(f"{data}: {NO_RESIDUALS_NOTE}.")
-                print(f"jaxcal: note: {data}: {NO_RESIDUALS_NOTE}", file=sys.stderr)
+            notes.append(f"{data}: not read (the report carries its own residuals).")
         try:
             page = calibration_page(doc, notes=notes)
         except ValueError as err:

@@ -639,18 +639,36 @@ def test_report_command_end_to_end(calibrated, capsys):
     assert code == 0, err
 
 
-def test_report_data_without_residuals_says_so(calibrated, capsys):
+def test_report_data_recomputes_missing_residuals(calibrated, capsys):
+    """A report without per-configuration residuals (an older or trimmed one) and its data
+    file: the residuals are recomputed from the report's robot files and planes. The
+    calibrated robot's sizes against its identified plane equal those `calibrate` wrote; the
+    nominal robot's are scored against the plane fitted to its own points (calibrate started
+    from a plane fitted by eq. 12, so those agree closely, not exactly)."""
+    from jaxcal._report_cli import residuals_from_data
+
     tmp, _ = calibrated
     report = json.loads((tmp / "report.json").read_text())
-    report.pop("residuals", None)
+    written = report.pop("residuals")
     path = tmp / "old.json"
     path.write_text(json.dumps(report))
+    recomputed = residuals_from_data(report, tmp / "touch.csv", path)
+    for key in ("term", "method", "configuration", "label", "tool"):
+        assert recomputed[key] == written[key], key
+    np.testing.assert_allclose(recomputed["after"], written["after"], rtol=1e-9, atol=1e-15)
+    before, nominal = np.asarray(recomputed["before"]), np.asarray(written["before"])
+    assert abs(np.sqrt(np.mean(before**2)) / np.sqrt(np.mean(nominal**2)) - 1) < 0.05
     out = tmp / "old.html"
     code, _, err = cli(*["report", path, "--data", tmp / "touch.csv", "--out", out])
-    assert code == 0
-    assert "per-configuration residuals need a report" in err
-    residuals = section(parse(out.read_text()), "residuals").text()
-    assert "per-configuration residuals need a report" in residuals
+    assert code == 0, err
+    page = parse(out.read_text())
+    assert page.json_block("report-data")["residuals"]["after"] == recomputed["after"]
+    assert "recomputed from" in section(page, "residuals").text()
+    # Without the robot files the report names, one line says what is missing.
+    report["calibrated_robot"] = str(tmp / "gone.toml")
+    path.write_text(json.dumps(report))
+    code, _, err = cli(*["report", path, "--data", tmp / "touch.csv", "--out", out, "--force"])
+    assert_user_error(code, err, "gone.toml", "not found")
 
 
 def test_report_command_on_a_study_folder(tmp_path, capsys):
