@@ -693,6 +693,20 @@ def _random_multiple(a_design: float, a_random: dict) -> float:
     return float(np.exp((math.log(a_design) - intercept) / slope))
 
 
+def _term_at(template: Term, joints, labels) -> Term:
+    """The method's template term at the configurations ``joints`` (plane / point labels
+    ``labels``), unit weights, the first tool: the pool's and the design's terms."""
+    n = len(joints)
+    return dataclasses.replace(
+        template,
+        joints=jnp.asarray(joints),
+        targets=jnp.zeros((n, template.targets.shape[1])),
+        labels=jnp.asarray(labels, dtype=jnp.int32),
+        weight=jnp.ones(n),
+        tools=jnp.zeros(n, dtype=jnp.int32),
+    )
+
+
 def design(
     robot: Robot,
     method: str,
@@ -789,14 +803,7 @@ def design(
         from ._sampling import random_joints
 
         joints, labels_all = random_joints(robot, n_all, rng), np.zeros(n_all, dtype=int)
-    everything = dataclasses.replace(
-        template,
-        joints=jnp.asarray(joints),
-        targets=jnp.zeros((n_all, template.targets.shape[1])),
-        labels=jnp.asarray(labels_all, dtype=jnp.int32),
-        weight=jnp.ones(n_all),
-        tools=jnp.zeros(n_all, dtype=jnp.int32),
-    )
+    everything = _term_at(template, joints, labels_all)
     problem_all = Problem(robot.structure, (everything,))
     x0 = problem_all.initial_vector(robot)
     w_all = np.asarray(observation_matrix(problem_all, x0))
@@ -833,14 +840,7 @@ def design(
     q0 = joints[chosen]
     design_labels = labels[chosen]
     low, high = robot.joint_bounds()
-    term0 = dataclasses.replace(
-        everything,
-        joints=jnp.asarray(q0),
-        targets=jnp.zeros((k, template.targets.shape[1])),
-        labels=jnp.asarray(design_labels, dtype=jnp.int32),
-        weight=jnp.ones(k),
-        tools=jnp.zeros(k, dtype=jnp.int32),
-    )
+    term0 = _term_at(template, q0, design_labels)
     setting = _Setting(
         problem=Problem(robot.structure, (term0,)),
         x=jnp.asarray(x0),
