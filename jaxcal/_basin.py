@@ -83,6 +83,8 @@ RANDOM_SEED = 12  # their key (fixed: every solve of a problem sees the same rea
 RESTART_REL = 1e-3  # restart while the normalised RMS > RESTART_REL x its initial value
 GOOD_RMS = 1e-4  # ... and above this (m): wrong minima sit at >= 1e-2 m, probes at ~1e-5 m
 PLAIN_REL = 1e-4  # the plain pass is kept when its RMS is below this x the initial (or GOOD_RMS)
+NOISE_FACTOR = 3.0  # ... or, with the noise given, below this x the noise (a measured probe's
+#                     noise can exceed GOOD_RMS; without it such data always run the search)
 AGREE_REL = 1e-2  # restarts stop when one ends within 1% of the best cost (the same minimum)
 AGREE_MAX = 0.05  # ... and that best is within this x the initial normalised RMS
 EXACT_RMS = 1e-9  # m: the wide polish runs when the polish's RMS > 2 s x the search's + this
@@ -263,13 +265,20 @@ def flatness(problem: Problem, x, qr):
     return extent(problem, x, qr) / jnp.maximum(spread, 1e-300)
 
 
-def fit_is_plausible(cost, cost_initial, status, m: int, unit=1.0):
+def fit_is_plausible(cost, cost_initial, status, m: int, unit=1.0, noise=None):
     """Whether a solve's fit looks like the truth's (host floats or traced): RMS (m, rows
-    divided by ``unit``, the row scale) at most max(PLAIN_REL x the initial RMS, GOOD_RMS) and
-    converged. Wrong minima of the studies sit at >= 1e-2 m."""
+    divided by ``unit``, the row scale) at most max(PLAIN_REL x the initial RMS, GOOD_RMS, and
+    NOISE_FACTOR x ``noise`` when the measurement noise is given) and converged. Wrong minima
+    of the studies sit at >= 1e-2 m. Why not a noise-free test of the residual's structure: a
+    real robot the base set cannot hold exactly (a tool point millimetres from the last axis)
+    ends at a true minimum of 0.1-1 mm RMS, which only the noise level tells from probe noise
+    (measured: one method-1 trial of the paper-practical study at 0.11 m)."""
     rms = jnp.sqrt(2.0 * cost / m) / unit
     rms0 = jnp.sqrt(2.0 * cost_initial / m) / unit
-    return (rms <= jnp.maximum(PLAIN_REL * rms0, GOOD_RMS)) & (status == CONVERGED)
+    limit = jnp.maximum(PLAIN_REL * rms0, GOOD_RMS)
+    if noise is not None:
+        limit = jnp.maximum(limit, NOISE_FACTOR * noise)
+    return (rms <= limit) & (status == CONVERGED)
 
 
 def is_folded(problem: Problem, x, x0, qr):
@@ -564,7 +573,7 @@ _search_jit = jax.jit(search_and_regauge, static_argnames=("plan",))
 
 def robust_host(
     robot, problem: Problem, identifiability, x0, plain: Solution, options, solver, solve,
-    seed: int = 0, unit: float = 1.0,
+    seed: int = 0, unit: float = 1.0, noise: float | None = None,
 ):  # fmt: skip
     """`robust_solve` from the host, given the plain pass's ``plain`` (stage 0, over the base
     set from x0): the search program is compiled and run only when that pass is not kept, and
@@ -584,7 +593,9 @@ def robust_host(
     x_plain = x0.at[index].set(plain.x)
     plain_folded = folded(x_plain)
     info = dict(searched=False, folded=plain_folded, attempts=0, scale=1.0, passes=1)
-    plausible = bool(fit_is_plausible(float(plain.cost), cost_initial, int(plain.status), m, unit))
+    plausible = bool(
+        fit_is_plausible(float(plain.cost), cost_initial, int(plain.status), m, unit, noise)
+    )
     if plausible and not plain_folded:
         return plain, x0, info
     plan = make_plan(robot, problem, identifiability, seed)

@@ -698,7 +698,7 @@ def _calibrate_robot(
     if robust:
         solution, x_ref, search = robust_host(
             robot, solved, identifiability, x0, solution, options, solver, _solve_jit,
-            seed=seed, unit=row_scale,
+            seed=seed, unit=row_scale, noise=noise,
         )  # fmt: skip
     iterations = int(solution.iterations)
     data0 = np.asarray(_data_rows(problem, x0))
@@ -826,7 +826,7 @@ def _calibrate_robot(
             not search["folded"]
             and fit_is_plausible(
                 float(solution.cost), float(solution.cost_initial), status_code,
-                problem.n_rows, row_scale,
+                problem.n_rows, row_scale, noise,
             )
         )  # fmt: skip
     if implausible:

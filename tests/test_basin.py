@@ -14,6 +14,7 @@ import pytest
 from props_support import cli
 
 import jaxcal
+import jaxcal._basin as basin
 from jaxcal import _basin, _calibrate
 from jaxcal._basin import flatness, make_plan, random_readings, scale_is_gauge
 from jaxcal._data import save_data
@@ -238,6 +239,24 @@ def test_far_truth_reached_by_the_plain_pass_is_flagged_as_far_not_as_degenerate
     assert result.status == "implausible"
     assert "far from its nominal model" in result.message
     assert "--plausible off" in result.message and "degenerate valley" not in result.message
+
+
+def test_given_noise_keeps_a_noisy_plain_fit_without_a_search():
+    """A measured probe's noise above GOOD_RMS (0.3 mm): with the noise given, the plain fit
+    at that level is kept (nothing searched, the plain solve's answer); the same fit fails
+    the noise-free test, which is why such data without --noise run the search."""
+    robot, _, term, _ = _case("plane-unknown", 0.002, 4, Noise(3e-4, 0.0, 1e-5))
+    plain = jaxcal.calibrate(robot, term, strategy="plain", noise=3e-4)
+    kept = jaxcal.calibrate(robot, term, noise=3e-4)
+    assert kept.strategy == "robust" and not kept.search["searched"]
+    np.testing.assert_array_equal(kept.x, plain.x)
+    assert kept.status == "converged" and kept.search["fit_plausible"]
+    rms = plain.rms_after  # metres (the solve saw rows in units of the given noise)
+    assert basin.GOOD_RMS < rms < basin.NOISE_FACTOR * 3e-4
+    m = plain.problem.n_rows
+    cost, cost0 = 0.5 * m * rms**2, 0.5 * m * plain.rms_before**2
+    assert not bool(basin.fit_is_plausible(cost, cost0, 1, m))
+    assert bool(basin.fit_is_plausible(cost, cost0, 1, m, noise=3e-4))
 
 
 def test_robust_is_for_planar_data_with_lm_only(far_known):
