@@ -52,19 +52,11 @@ def trial(robot, method, level, rng):
             axis=1,
         )
     )
-    # Held-out distance to the plane the calibration believes in: the known plane, or the
-    # identified one (the first unknowns of the stacked vector).
+    # Held-out distance to the plane the calibration believes in (the known one for method 1,
+    # the identified one for method 2: `CalibrationResult.planes` gives either).
     points = np.asarray(jaxcal.terminal_point(result.robot, np.asarray(held.joints)))
-    if method == "plane-known":
-        plane = next(iter(used.values()))
-        normal, offset = np.asarray(plane.normal), float(plane.offset)
-    else:
-        from jaxcal._measurements import _plane_geometry
-
-        normals, offsets = _plane_geometry(
-            result.problem.terms[0], result.x[: result.problem.n_unknowns]
-        )
-        normal, offset = np.asarray(normals)[0], float(np.asarray(offsets)[0])
+    (plane,) = result.planes()
+    normal, offset = np.asarray(plane["normal"]), float(plane["offset"])
     distance = points @ normal - offset
     return float(initial), float(np.sqrt(np.mean(distance**2))), result.status, seconds
 

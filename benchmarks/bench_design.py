@@ -151,19 +151,14 @@ def main(argv=None) -> int:
             "verdict": "PASS" if worst < TARGET_SECONDS and rows[-1]["status"] == 0 else "MISS",
         }
     )
-    print(f"{'name':<12} {'method':<12} {'K':>4} {'seconds':>9} {'compile':>9} {'cold':>9}")
+    from harness import HEADER, Harness, write_json_rows
+
+    print(HEADER)
     for r in rows:
         if r["name"] == "target":
             print(f"target: {r['detail']}: {r['seconds']:.1f} s {r['verdict']}")
-            continue
-        compile_s = r.get("compile_seconds")
-        cold = r.get("compile_included_seconds")
-        print(
-            f"{r['name']:<12} {r['method']:<12} {r['n_configs']:>4} {r['seconds']:>9.3f} "
-            f"{'' if compile_s is None else f'{compile_s:9.3f}':>9} "
-            f"{'' if cold is None else f'{cold:9.3f}':>9}"
-        )
-    from harness import write_json_rows
+        else:
+            Harness.print_row(r)
 
     print(f"wrote {write_json_rows(Path(args.json), rows)}")
     return 0
