@@ -486,6 +486,8 @@ def as_kept(solution: Solution, positions) -> Solution:
         solution,
         x=solution.x[positions],
         jacobian=solution.jacobian[:, positions],
+        normal=solution.normal[positions][:, positions],
+        normal_initial=solution.normal_initial[positions][:, positions],
         scale=solution.scale[positions],
     )
 

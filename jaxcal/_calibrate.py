@@ -34,7 +34,14 @@ from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_
 from ._problem import Prior, Problem, solve_base
 from ._robot import Robot, parameter_kind, with_point_tools, with_tool_points_of
 from ._runtime import require_x64
-from ._solvers import CONVERGED, SOLVERS, STATUS_MESSAGES, STATUS_NAMES, SolverOptions
+from ._solvers import (
+    CONVERGED,
+    SOLVERS,
+    STATUS_MESSAGES,
+    STATUS_NAMES,
+    SolverOptions,
+    inverse_cholesky_factor,
+)
 
 IMPLAUSIBLE = "implausible"
 DEGENERATE = "degenerate"
@@ -112,12 +119,38 @@ def _unit_column_sines(w: jax.Array):
     return sines, jnp.linalg.svd(r, compute_uv=False)
 
 
+def _gram_sines(normal: jax.Array):
+    """`_unit_column_sines` from the Gram matrix W^T W instead of W, and whether they are
+    accurate: the unit-column Gram matrix G = R^T R, so Cholesky's diagonal is |diag R| and
+    sqrt(eig G) the singular values. Accurate (relative error ~ eps cond(G) <= sqrt(eps))
+    when `inverse_cholesky_factor`'s test passes, which is where the QR is not needed."""
+    norms = jnp.sqrt(jnp.diagonal(normal))
+    null = norms <= DEFAULT_NULL_TOL * jnp.max(norms)
+    unit = jnp.where(null, 1.0, norms)
+    eye = jnp.eye(normal.shape[0], dtype=normal.dtype)
+    gram = jnp.where(null[:, None] | null[None, :], eye, normal / jnp.outer(unit, unit))
+    l_inv, accurate = inverse_cholesky_factor(gram)
+    sines = jnp.where(null, 0.0, 1.0 / jnp.abs(jnp.diagonal(l_inv)))
+    singular = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(gram)[::-1], 0.0))
+    return sines, singular, accurate & ~jnp.any(null)
+
+
 @partial(jax.jit, static_argnames=("kept",))
-def _excitation(problem: Problem, x0: jax.Array, kept):
+def _excitation(problem: Problem, x0: jax.Array, kept, normal_initial: jax.Array):
     """The data's excitation at the start: the rank structure of the data's own W (data rows
-    only) over the identifiable columns, at the nominal robot (see `_check_excitation`)."""
-    w = jax.jacfwd(problem.data_residuals)(x0)[:, jnp.asarray(kept)]
-    return _unit_column_sines(w)
+    only) over the identifiable columns, at the nominal robot (see `_check_excitation`).
+
+    From the solve's own W^T W at the start (``normal_initial``: no pass over W) when its
+    conditioning allows (`_gram_sines`), else from the QR of W: at N = 10,000 (position,
+    PUMA 560) the jacfwd and QR of the 30,000 x 27 W cost as much as two LM iterations
+    (docs/performance.md)."""
+    sines, singular, accurate = _gram_sines(normal_initial)
+
+    def from_qr(_):
+        w = jax.jacfwd(problem.data_residuals)(x0)[:, jnp.asarray(kept)]
+        return _unit_column_sines(w)
+
+    return jax.lax.cond(accurate, lambda _: (sines, singular), from_qr, None)
 
 
 # Compile time matters as much as run time for a command-line calibration (a cold run on a
@@ -131,13 +164,28 @@ _data_rows = jax.jit(Problem.data_residuals)
 @partial(jax.jit, static_argnames=("kept",))
 def _finish(problem: Problem, solution, x0: jax.Array, kept):
     """(J^T J)^-1 of the scaled final Jacobian, its singular values, the final unknowns and
-    the final data rows (weighted)."""
+    the final data rows (weighted).
+
+    From the solver's own J^T J by Cholesky when `inverse_cholesky_factor`'s test passes
+    (relative error ~ sqrt(eps) at most), else from the QR of the scaled J, which does not
+    square the condition number. Why: the QR of J cost ~10 ms at N = 10,000 (position), a
+    fifth of the whole solve (docs/performance.md)."""
     b = solution.x.shape[0]
-    scaled = solution.jacobian / solution.scale
-    r = jnp.linalg.qr(scaled, mode="r")
-    singular = jnp.linalg.svd(r, compute_uv=False)
-    r_inv = jax.scipy.linalg.solve_triangular(r, jnp.eye(b, dtype=r.dtype), lower=False)
-    cov_unit = (r_inv @ r_inv.T) / jnp.outer(solution.scale, solution.scale)
+    scale = solution.scale
+    unit_normal = solution.normal / jnp.outer(scale, scale)
+    l_inv, by_cholesky = inverse_cholesky_factor(unit_normal)
+
+    def from_normal(_):
+        singular = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(unit_normal)[::-1], 0.0))
+        return l_inv.T @ l_inv, singular
+
+    def from_qr(jacobian):
+        r = jnp.linalg.qr(jacobian / scale, mode="r")
+        r_inv = jax.scipy.linalg.solve_triangular(r, jnp.eye(b, dtype=r.dtype), lower=False)
+        return r_inv @ r_inv.T, jnp.linalg.svd(r, compute_uv=False)
+
+    cov_scaled, singular = jax.lax.cond(by_cholesky, from_normal, from_qr, solution.jacobian)
+    cov_unit = cov_scaled / jnp.outer(scale, scale)
     x_final = x0.at[jnp.asarray(kept)].set(solution.x)
     return cov_unit, singular, x_final, problem.data_residuals(x_final)
 
@@ -686,9 +734,10 @@ def _calibrate_robot(
     row_scale = 1.0 / noise if noise is not None else 1.0
     check = not allow_weak_data and not prior_kept
     solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
-    fast = _excitation(solved, x0, kept) if check else None
     solution = _solve_jit(solved.restrict(kept, x0), options, solver, x0[jnp.asarray(kept)])
-    # Refuse weak data before anything else is read back (the solve runs meanwhile).
+    # Refuse weak data before anything else is read back. The solve starts at x0 over the
+    # same rows, so its first J^T J is the data's (no prior rows when checking).
+    fast = _excitation(solved, x0, kept, solution.normal_initial) if check else None
     excitation = _check_excitation(solved, x0, kept, fast) if check else None
     # The reference the base set is embedded in: the nominal robot, or the robust solve's
     # (non-identifiable parameters it had to move; see `_basin`).

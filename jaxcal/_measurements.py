@@ -285,15 +285,27 @@ def pose_rows(structure: RobotStructure, params, joints, tools, targets) -> jax.
     """The pose residual (n_configs, 6): P(q) - P_measured, then log(R(q) R_measured^T) (a
     world-frame rotation vector). ``joints`` (n_joints, n_configs); ``tools`` None, an index
     or one per configuration. Differentiable in params, joints and targets; its derivatives
-    are analytic (`_pose_rows_jvp`)."""
+    are analytic (`_frame_rows_jvp`)."""
     static = "rows" if tools is not None and not isinstance(tools, int) else tools
     rows = tools if static == "rows" else None
-    return _pose_rows(structure, static, params, joints, rows, targets)
+    return _frame_rows(structure, static, True, params, joints, rows, targets)
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _pose_rows(structure, static_tools, params, joints, rows, targets):
+def position_rows(structure: RobotStructure, params, joints, tools, targets) -> jax.Array:
+    """The position residual (n_configs, 3): P(q) - P_measured, with the pose residual's
+    analytic derivatives (`_frame_rows_jvp`, its three position rows). Arguments as
+    `pose_rows`; ``targets`` (n_configs, 3)."""
+    static = "rows" if tools is not None and not isinstance(tools, int) else tools
+    rows = tools if static == "rows" else None
+    return _frame_rows(structure, static, False, params, joints, rows, targets)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _frame_rows(structure, static_tools, orientation, params, joints, rows, targets):
     tools = rows if static_tools == "rows" else static_tools
+    if not orientation:
+        px, py, pz = jax.lax.optimization_barrier(terminal_xyz(structure, params, joints, tools))
+        return jnp.stack([px - targets[:, 0], py - targets[:, 1], pz - targets[:, 2]], axis=-1)
     # The barrier makes XLA compute the frame once instead of once per consumer entry.
     x, y, z, p = jax.lax.optimization_barrier(chain(structure, params, joints, tools))
     wx, wy, wz = _orientation_error((x, y, z), (targets[:, 3], targets[:, 4], targets[:, 5]))
@@ -301,43 +313,50 @@ def _pose_rows(structure, static_tools, params, joints, rows, targets):
     return jnp.stack(position + [wx, wy, wz], axis=-1)
 
 
-@partial(_pose_rows.defjvp, symbolic_zeros=True)
-def _pose_rows_jvp(structure, static_tools, primals, tangents):
-    """Analytic derivatives of the pose residual.
+@partial(_frame_rows.defjvp, symbolic_zeros=True)
+def _frame_rows_jvp(structure, static_tools, orientation, primals, tangents):
+    """Analytic derivatives of the pose residual (``orientation``) or of its position rows.
 
     A factor's value moves the tool frame by its world-frame twist (`_kinematics.twists`):
     the position rows by v = a x (P - o) (rotation) or a (translation), the rotation by w = a
     (rotation only). The orientation rows then move by J_l^-1(e) w, e the residual rotation
     vector (`left_jacobian_inverse_entries`), so the matrix log is needed at the residual's
-    value only, never under `jacfwd`. W is one matrix product of these 6-row columns with the
+    value only, never under `jacfwd`. W is one matrix product of these columns with the
     tangents (`_kinematics.contract`). Why: JAX's forward mode carries the whole frame (12
     entries) and the log's expression through every tangent; measured at N = 100,000 (PUMA
-    560): 9 -> ~2 us per configuration (docs/performance.md). Checked against jacrev and
-    finite differences at large orientation errors and near a half turn
-    (tests/test_pose_jacobian.py).
+    560): 9 -> ~2 us per configuration (docs/performance.md). For the position rows the
+    product also hands the solver W^T in the layout its products read, where XLA wrote JAX's
+    forward-mode tangents configuration-major at half speed (docs/performance.md). Checked
+    against jacrev and finite differences at large orientation errors and near a half turn
+    (tests/test_pose_jacobian.py, tests/test_position_jacobian.py).
     """
     params, joints, rows, targets = primals
     d_params, d_joints, _, d_targets = tangents
     tools = rows if static_tools == "rows" else static_tools
     frame, axes = frame_axes(structure, params, joints, tools)
     batch = joints.shape[1]
-    model = frame[:3]
-    rotvecs = (targets[:, 3], targets[:, 4], targets[:, 5])
-    error = _orientation_error(model, rotvecs)
-    # The log and J_l^-1 computed once and stored: fused into each of the ~50 orientation
-    # entries of the columns, XLA's CPU backend recomputed the log once per entry.
-    inverse = left_jacobian_inverse_entries(error)
-    stored = stored_rows(list(error) + [inverse[i][k] for i in range(3) for k in range(3)])
-    error = stored[:3]
-    inverse = [stored[3 + 3 * i : 6 + 3 * i] for i in range(3)]
+    position = [frame[3][c] - targets[:, c] for c in range(3)]
+    if orientation:
+        model = frame[:3]
+        rotvecs = (targets[:, 3], targets[:, 4], targets[:, 5])
+        error = _orientation_error(model, rotvecs)
+        # The log and J_l^-1 computed once and stored: fused into each of the ~50 orientation
+        # entries of the columns, XLA's CPU backend recomputed the log once per entry.
+        inverse = left_jacobian_inverse_entries(error)
+        stored = stored_rows(list(error) + [inverse[i][k] for i in range(3) for k in range(3)])
+        error = stored[:3]
+        inverse = [stored[3 + 3 * i : 6 + 3 * i] for i in range(3)]
     columns = []
     for v, w in twists(axes, frame[3]):
-        if w is None:
+        if not orientation:
+            columns.append(v)
+        elif w is None:
             columns.append(v + [0.0, 0.0, 0.0])
         else:
             columns.append(v + [sum(inverse[i][k] * w[k] for k in range(3)) for i in range(3)])
-    primal = jnp.stack([frame[3][c] - targets[:, c] for c in range(3)] + list(error), axis=-1)
-    tangent = jnp.zeros((batch, 6), dtype=primal.dtype)
+    primal = jnp.stack(position + (list(error) if orientation else []), axis=-1)
+    n_rows = primal.shape[-1]
+    tangent = jnp.zeros((batch, n_rows), dtype=primal.dtype)
     if not is_symbolic_zero(d_params):
         index, cols = zip(*parameter_columns(axes, columns), strict=True)
         tangent = tangent + contract(list(cols), batch, d_params, index)
@@ -346,13 +365,16 @@ def _pose_rows_jvp(structure, static_tools, primals, tangents):
         if extra is not None:
             tangent = tangent + extra
     if not is_symbolic_zero(d_targets):
-        # The measurements' own derivative (rarely needed): JAX's forward mode through the
-        # measured rotation's exp and the log, the model frame held fixed.
-        def from_targets(t):
-            w = _orientation_error(model, (t[:, 3], t[:, 4], t[:, 5]))
-            return jnp.stack([-t[:, c] for c in range(3)] + list(w), axis=-1)
+        if orientation:
+            # The measurements' own derivative (rarely needed): JAX's forward mode through
+            # the measured rotation's exp and the log, the model frame held fixed.
+            def from_targets(t):
+                w = _orientation_error(model, (t[:, 3], t[:, 4], t[:, 5]))
+                return jnp.stack([-t[:, c] for c in range(3)] + list(w), axis=-1)
 
-        tangent = tangent + jax.jvp(from_targets, (targets,), (d_targets,))[1]
+            tangent = tangent + jax.jvp(from_targets, (targets,), (d_targets,))[1]
+        else:
+            tangent = tangent - d_targets[:, :3]
     return primal, tangent
 
 
@@ -360,10 +382,8 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
     """Model minus measurement for one term, (n_configs, rows_per_config), unweighted; the
     point method's known distances are `pair_residual`."""
     if term.method == POSITION:
-        # The barrier keeps XLA from recomputing the whole chain once per stacked component
-        # (measured: 50x slower inside the vmapped sweeps without it).
-        px, py, pz = jax.lax.optimization_barrier(terminal_points(structure, params, term))
-        return jnp.stack([px, py, pz], axis=-1) - term.targets
+        tools = _tools_arg(structure, term)
+        return position_rows(structure, params, term.joints.T, tools, term.targets)
     if term.method == POSE:
         tools = _tools_arg(structure, term)
         return pose_rows(structure, params, term.joints.T, tools, term.targets)

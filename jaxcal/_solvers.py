@@ -79,15 +79,18 @@ class SolverOptions:
 class Solution:
     """What a solve returns (a pytree: vmapped solves give batched fields).
 
-    x: final estimate; residuals, jacobian: at x; status: one of the status codes;
-    iterations; cost_initial, cost: 0.5 |r|^2 at the start and at x; scale: column norms used;
-    cholesky_steps: how many of the steps were solved by the normal equations (the others by
-    QR, see `_damped_step`).
+    x: final estimate; residuals, jacobian: at x; normal: J^T J at x (the Gauss-Newton
+    Hessian, unscaled); normal_initial: J^T J at the start (the data's excitation there,
+    without another pass over J); status: one of the status codes; iterations; cost_initial, cost:
+    0.5 |r|^2 at the start and at x; scale: column norms used; cholesky_steps: how many of the
+    steps were solved by the normal equations (the others by QR, see `_damped_step`).
     """
 
     x: jax.Array
     residuals: jax.Array
     jacobian: jax.Array
+    normal: jax.Array
+    normal_initial: jax.Array
     status: jax.Array
     iterations: jax.Array
     cost_initial: jax.Array
@@ -145,6 +148,27 @@ def normal_equations_limit(dtype=jnp.float64) -> float:
     return float(1.0 / np.sqrt(np.finfo(dtype).eps))
 
 
+def inverse_cholesky_factor(a: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """L^-1 for the Cholesky factor L of the symmetric matrix ``a`` (a = L L^T), and whether
+    solving with it is accurate: a bound on the 1-norm condition number of ``a``,
+    |a|_1 |L^-1|_inf |L^-1|_1 >= |a|_1 |a^-1|_1, is finite and at most
+    `normal_equations_limit` (a result's relative error is then at most about sqrt(eps)).
+
+    L^-1 once (one triangular solve): it bounds the condition number and gives solves and the
+    inverse by small products. The test is conservative (it may refuse a little early, never
+    accept too late). Why not cho_solve: on the 23 x 23 systems of a sweep trial each LAPACK
+    call costs more in overhead than in arithmetic (docs/performance.md).
+    """
+    eye = jnp.eye(a.shape[0], dtype=a.dtype)
+    chol = jnp.linalg.cholesky(a)
+    l_inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
+    inverse_norm = jnp.max(jnp.sum(jnp.abs(l_inv), axis=1)) * jnp.max(
+        jnp.sum(jnp.abs(l_inv), axis=0)
+    )
+    condition = jnp.max(jnp.sum(jnp.abs(a), axis=0)) * inverse_norm
+    return l_inv, jnp.isfinite(condition) & (condition <= normal_equations_limit(a.dtype))
+
+
 def _damped_step(jacobian_t, residuals, normal, gradient, scale, damping):
     """The scaled step s of min |J D^-1 s + r|^2 + damping |s|^2, and whether it came from
     the normal equations.
@@ -161,22 +185,9 @@ def _damped_step(jacobian_t, residuals, normal, gradient, scale, damping):
     docs/performance.md has the calibrate rows).
     """
     n = normal.shape[0]
-    eye = jnp.eye(n, dtype=normal.dtype)
-    a = normal / jnp.outer(scale, scale) + damping * eye
+    a = normal / jnp.outer(scale, scale) + damping * jnp.eye(n, dtype=normal.dtype)
     g = gradient / scale
-    chol = jnp.linalg.cholesky(a)
-    # L^-1 once (one triangular solve): it bounds the condition number and gives the step by
-    # two small products. |A^-1|_1 = |L^-T L^-1|_1 <= |L^-1|_inf |L^-1|_1, so the test is
-    # conservative (it may pick QR a little early, never Cholesky too late); the step's error
-    # through L^-1, ~cond(L) eps = sqrt(cond(A)) eps, is within what the test allows. Why
-    # not cho_solve: on the 23 x 23 systems of a sweep trial each LAPACK call costs more in
-    # overhead than in arithmetic (docs/performance.md).
-    l_inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
-    inverse_norm = jnp.max(jnp.sum(jnp.abs(l_inv), axis=1)) * jnp.max(
-        jnp.sum(jnp.abs(l_inv), axis=0)
-    )
-    condition = jnp.max(jnp.sum(jnp.abs(a), axis=0)) * inverse_norm
-    by_cholesky = jnp.isfinite(condition) & (condition <= normal_equations_limit(a.dtype))
+    l_inv, by_cholesky = inverse_cholesky_factor(a)
 
     def cholesky_step(_):
         return -(l_inv.T @ (l_inv @ g))
@@ -202,6 +213,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         r=jnp.zeros(m, dtype),
         jt=jnp.zeros((b, m), dtype),
         normal=jnp.zeros((b, b), dtype),
+        normal_initial=jnp.zeros((b, b), dtype),
         gradient=jnp.zeros(b, dtype),
         cost=jnp.asarray(jnp.inf, dtype),
         cost_initial=jnp.asarray(jnp.inf, dtype),
@@ -324,6 +336,7 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
             r=r,
             jt=jt,
             normal=normal,
+            normal_initial=jnp.where(first, normal_new, state["normal_initial"]),
             gradient=gradient,
             cost=cost_kept,
             cost_initial=cost_initial,
@@ -343,6 +356,8 @@ def _solve(fn, x0, args, options: SolverOptions, damped: bool) -> Solution:
         x=final["x"],
         residuals=final["r"],
         jacobian=final["jt"].T,
+        normal=final["normal"],
+        normal_initial=final["normal_initial"],
         status=final["status"],
         iterations=final["iteration"],
         cost_initial=final["cost_initial"],

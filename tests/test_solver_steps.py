@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 
 import jaxcal
-from jaxcal._solvers import _damped_step, _qr_step, normal_equations_limit
+from jaxcal._solvers import (
+    _damped_step,
+    _qr_step,
+    inverse_cholesky_factor,
+    normal_equations_limit,
+)
 
 
 def _system(rng, m, b, condition):
@@ -72,3 +77,59 @@ def test_a_calibration_takes_its_steps_by_cholesky_and_reports_them(puma, pertur
     assert int(solution.cholesky_steps) == int(solution.iterations)
     rms = float(jnp.sqrt(2 * solution.cost / solution.residuals.shape[0]))
     assert rms < 2e-5
+
+
+@jax.tree_util.register_pytree_node_class
+class _LinearProblem:
+    """The linear model r(x) = J x + r0: what `_finish` and `_excitation` read of a problem."""
+
+    def __init__(self, jac, r0):
+        self.jac, self.r0 = jac, r0
+
+    def data_residuals(self, x):
+        return self.jac @ x + self.r0
+
+    def tree_flatten(self):
+        return (self.jac, self.r0), None
+
+    @classmethod
+    def tree_unflatten(cls, _, leaves):
+        return cls(*leaves)
+
+
+@pytest.mark.parametrize("condition", [1e2, 1e6])
+def test_covariance_and_excitation_from_the_normal_matrix_match_numpy(condition):
+    """`calibrate`'s covariance, singular values and excitation sines: from J^T J by Cholesky
+    where the conditioning allows, by QR otherwise (cond(J) = 1e6 squares past 1/sqrt(eps));
+    both against NumPy's SVD, inverse and QR of J."""
+    from jaxcal._calibrate import _excitation, _finish
+
+    rng = np.random.default_rng(4)
+    jac, r = _system(rng, 400, 12, condition)
+    b = jac.shape[1]
+    # The column scale of a solve: the start's column norms, not the end's.
+    scale = jnp.linalg.norm(jac, axis=0) * jnp.asarray(rng.uniform(0.5, 2.0, b))
+    solution = jaxcal.Solution(
+        x=jnp.zeros(b), residuals=r, jacobian=jac, normal=jac.T @ jac,
+        normal_initial=jac.T @ jac, status=jnp.asarray(1), iterations=jnp.asarray(3),
+        cost_initial=jnp.asarray(1.0), cost=jnp.asarray(0.5), scale=scale,
+        cholesky_steps=jnp.asarray(3),
+    )  # fmt: skip
+    problem, x0, kept = _LinearProblem(jac, r), jnp.zeros(b), tuple(range(b))
+    # Which path each case takes: Cholesky for cond(J) = 1e2, QR for 1e6.
+    _, by_cholesky = inverse_cholesky_factor(solution.normal / jnp.outer(scale, scale))
+    assert bool(by_cholesky) == (condition < 1e4)
+    cov_unit, singular, _, rows = _finish(problem, solution, x0, kept)
+    jac_np = np.asarray(jac)
+    scaled = jac_np / np.asarray(scale)
+    np.testing.assert_allclose(singular, np.linalg.svd(scaled, compute_uv=False), rtol=1e-8)
+    # (J^T J)^-1 = V S^-2 V^T from the SVD of J (no squared condition number in the truth).
+    _, sv, vt = np.linalg.svd(jac_np, full_matrices=False)
+    inverse = (vt.T / sv**2) @ vt
+    np.testing.assert_allclose(cov_unit, inverse, rtol=1e-6, atol=1e-9 * np.abs(inverse).max())
+    np.testing.assert_array_equal(rows, r)
+    sines, singular = _excitation(problem, x0, kept, solution.normal_initial)
+    unit = jac_np / np.linalg.norm(jac_np, axis=0)
+    qr_sines = np.abs(np.diagonal(np.linalg.qr(unit, mode="r")))
+    np.testing.assert_allclose(sines, qr_sines, rtol=1e-7)
+    np.testing.assert_allclose(singular, np.linalg.svd(unit, compute_uv=False), rtol=1e-7)
