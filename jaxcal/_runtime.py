@@ -25,12 +25,21 @@ DEFAULT_CACHE_DIR = Path("~/.cache/jaxcal/xla")
 CACHE_MIN_COMPILE_SECONDS = 0.2
 
 
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def configure_runtime(
     *,
     x64: bool = True,
     xla_flags: bool = True,
     blas_threads: int | None = 1,
     cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
+    cpu_devices: int | None = None,
 ) -> dict:
     """Set up this process for jaxcal's measured defaults; returns what was set.
 
@@ -46,8 +55,25 @@ def configure_runtime(
             compiled kinematics of earlier runs (None: leave the cache alone; the environment
             variable ``JAXCAL_CACHE_DIR`` overrides the folder, ``JAXCAL_CACHE_DIR=off``
             disables it). A cache already configured by the user is kept.
+        cpu_devices: how many CPU devices JAX shows (``jax_num_cpu_devices``; default: one
+            per core this process may use, `available_cores`), unless the user set it or
+            ``--xla_force_host_platform_device_count``. Why: a Monte Carlo study splits its
+            trials over the devices, one compiled loop per core (`jaxcal.TrialRunner`); on one
+            device a trial's small arrays leave the second core idle (measured, 2 cores,
+            method-2 trials of 100 configurations: 364-410 -> 737-884 trials/s). Everything
+            else runs on the first device as before, with every core for its own operations.
+            Effective only before JAX creates its CPU backend.
     """
     done: dict = {}
+    user_devices = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+    if not user_devices and jax.config.jax_num_cpu_devices == -1:
+        count = int(cpu_devices) if cpu_devices is not None else available_cores()
+        if count > 1:
+            try:
+                jax.config.update("jax_num_cpu_devices", count)
+                done["jax_num_cpu_devices"] = count
+            except RuntimeError:  # the CPU backend already exists: its devices stay
+                pass
     if xla_flags:
         flags = os.environ.get("XLA_FLAGS", "")
         if "xla_cpu_use_fusion_emitters" not in flags:

@@ -29,7 +29,7 @@ WORKER = """
 import sys
 from pathlib import Path
 import jaxcal
-jaxcal.configure_runtime(cache_dir=None)
+jaxcal.configure_runtime(cache_dir=None, cpu_devices=1)
 import jax
 process, port, task = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 jax.distributed.initialize(
