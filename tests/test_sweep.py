@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import pytest
 from small_study import study_text
 
@@ -123,8 +124,11 @@ def test_other_study_in_the_same_folder_is_refused(first_run, tmp_path):
 
 
 def test_two_host_devices_give_the_same_numbers(first_run, tmp_path):
+    """The study of this process (one device per core, `configure_runtime`) rerun on another
+    number of host devices: 1 where this process has several, else 2."""
     tmp, out, _ = first_run
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    other = 1 if len(jax.devices()) > 1 else 2
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={other}")
     target = tmp_path / "two"
     done = subprocess.run(
         [
@@ -143,7 +147,7 @@ def test_two_host_devices_give_the_same_numbers(first_run, tmp_path):
         timeout=600,
     )
     assert done.returncode == 0, done.stderr
-    assert "on 2 device(s)" in done.stdout
+    assert f"on {other} device(s)" in done.stdout
     assert_same_rows(_rows(out), _rows(target))
 
 
