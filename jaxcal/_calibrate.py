@@ -40,7 +40,7 @@ from ._solvers import (
     STATUS_MESSAGES,
     STATUS_NAMES,
     SolverOptions,
-    inverse_cholesky_factor,
+    normal_equations_limit,
 )
 
 IMPLAUSIBLE = "implausible"
@@ -119,23 +119,42 @@ def _unit_column_sines(w: jax.Array):
     return sines, jnp.linalg.svd(r, compute_uv=False)
 
 
-def _gram_sines(normal: jax.Array):
-    """`_unit_column_sines` from the Gram matrix W^T W instead of W, and whether they are
-    accurate: the unit-column Gram matrix G = R^T R, so Cholesky's diagonal is |diag R| and
-    sqrt(eig G) the singular values. Accurate (relative error ~ eps cond(G) <= sqrt(eps))
-    when `inverse_cholesky_factor`'s test passes, which is where the QR is not needed."""
-    norms = jnp.sqrt(jnp.diagonal(normal))
-    null = norms <= DEFAULT_NULL_TOL * jnp.max(norms)
-    unit = jnp.where(null, 1.0, norms)
-    eye = jnp.eye(normal.shape[0], dtype=normal.dtype)
-    gram = jnp.where(null[:, None] | null[None, :], eye, normal / jnp.outer(unit, unit))
-    l_inv, accurate = inverse_cholesky_factor(gram)
-    sines = jnp.where(null, 0.0, 1.0 / jnp.abs(jnp.diagonal(l_inv)))
-    singular = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(gram)[::-1], 0.0))
-    return sines, singular, accurate & ~jnp.any(null)
+def _inverse_cholesky_host(a: np.ndarray) -> tuple[np.ndarray, bool]:
+    """`inverse_cholesky_factor` in NumPy, for the b x b matrices read back after a solve (no
+    compile: microseconds for b ~ 30, where compiling the same in XLA took ~0.2 s per use)."""
+    try:
+        l_inv = np.linalg.inv(np.linalg.cholesky(a))
+    except np.linalg.LinAlgError:
+        return np.full_like(a, np.nan), False
+    bound = np.abs(a).sum(axis=0).max() * np.abs(l_inv).sum(axis=1).max()
+    condition = bound * np.abs(l_inv).sum(axis=0).max()
+    return l_inv, bool(np.isfinite(condition) and condition <= normal_equations_limit())
+
+
+def _gram_sines(normal) -> tuple[np.ndarray, np.ndarray, bool]:
+    """`_unit_column_sines` from the Gram matrix W^T W instead of W (NumPy, b x b), and whether
+    they are accurate: the unit-column Gram matrix G = R^T R, so Cholesky's diagonal is
+    |diag R| and sqrt(eig G) the singular values. Accurate (relative error ~ eps cond(G) <=
+    sqrt(eps)) when `inverse_cholesky_factor`'s test passes, which is where the QR is not
+    needed."""
+    normal = np.asarray(normal)
+    norms = np.sqrt(np.diagonal(normal))
+    null = norms <= DEFAULT_NULL_TOL * np.max(norms)
+    if np.any(null) or not np.all(np.isfinite(normal)):
+        return np.zeros(len(norms)), np.zeros(len(norms)), False
+    gram = normal / np.outer(norms, norms)
+    l_inv, accurate = _inverse_cholesky_host(gram)
+    sines = 1.0 / np.abs(np.diagonal(l_inv))
+    singular = np.sqrt(np.maximum(np.linalg.eigvalsh(gram)[::-1], 0.0))
+    return sines, singular, accurate
 
 
 @partial(jax.jit, static_argnames=("kept",))
+def _excitation_by_qr(problem: Problem, x0: jax.Array, kept):
+    w = jax.jacfwd(problem.data_residuals)(x0)[:, jnp.asarray(kept)]
+    return _unit_column_sines(w)
+
+
 def _excitation(problem: Problem, x0: jax.Array, kept, normal_initial: jax.Array):
     """The data's excitation at the start: the rank structure of the data's own W (data rows
     only) over the identifiable columns, at the nominal robot (see `_check_excitation`).
@@ -143,14 +162,11 @@ def _excitation(problem: Problem, x0: jax.Array, kept, normal_initial: jax.Array
     From the solve's own W^T W at the start (``normal_initial``: no pass over W) when its
     conditioning allows (`_gram_sines`), else from the QR of W: at N = 10,000 (position,
     PUMA 560) the jacfwd and QR of the 30,000 x 27 W cost as much as two LM iterations
-    (docs/performance.md)."""
+    (docs/performance.md). Decided on the host, so the QR path is compiled only when used."""
     sines, singular, accurate = _gram_sines(normal_initial)
-
-    def from_qr(_):
-        w = jax.jacfwd(problem.data_residuals)(x0)[:, jnp.asarray(kept)]
-        return _unit_column_sines(w)
-
-    return jax.lax.cond(accurate, lambda _: (sines, singular), from_qr, None)
+    if accurate:
+        return sines, singular
+    return _excitation_by_qr(problem, x0, kept)
 
 
 # Compile time matters as much as run time for a command-line calibration (a cold run on a
@@ -158,36 +174,38 @@ def _excitation(problem: Problem, x0: jax.Array, kept, normal_initial: jax.Array
 # calibration (the first, the noise and robust-loss rounds) goes through this one compiled
 # function, started from an explicit x0 so that the traced program is always the same.
 _solve_jit = jax.jit(solve_base, static_argnames=("solver",))
-_data_rows = jax.jit(Problem.data_residuals)
+_data_rows = jax.jit(lambda problem, x: problem.data_residuals(x))
 
 
-@partial(jax.jit, static_argnames=("kept",))
+@jax.jit
+def _covariance_by_qr(solution):
+    b = solution.x.shape[0]
+    r = jnp.linalg.qr(solution.jacobian / solution.scale, mode="r")
+    r_inv = jax.scipy.linalg.solve_triangular(r, jnp.eye(b, dtype=r.dtype), lower=False)
+    return r_inv @ r_inv.T, jnp.linalg.svd(r, compute_uv=False)
+
+
 def _finish(problem: Problem, solution, x0: jax.Array, kept):
     """(J^T J)^-1 of the scaled final Jacobian, its singular values, the final unknowns and
-    the final data rows (weighted).
+    the final data rows (weighted), as NumPy arrays.
 
-    From the solver's own J^T J by Cholesky when `inverse_cholesky_factor`'s test passes
-    (relative error ~ sqrt(eps) at most), else from the QR of the scaled J, which does not
-    square the condition number. Why: the QR of J cost ~10 ms at N = 10,000 (position), a
-    fifth of the whole solve (docs/performance.md)."""
-    b = solution.x.shape[0]
-    scale = solution.scale
-    unit_normal = solution.normal / jnp.outer(scale, scale)
-    l_inv, by_cholesky = inverse_cholesky_factor(unit_normal)
-
-    def from_normal(_):
-        singular = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(unit_normal)[::-1], 0.0))
-        return l_inv.T @ l_inv, singular
-
-    def from_qr(jacobian):
-        r = jnp.linalg.qr(jacobian / scale, mode="r")
-        r_inv = jax.scipy.linalg.solve_triangular(r, jnp.eye(b, dtype=r.dtype), lower=False)
-        return r_inv @ r_inv.T, jnp.linalg.svd(r, compute_uv=False)
-
-    cov_scaled, singular = jax.lax.cond(by_cholesky, from_normal, from_qr, solution.jacobian)
-    cov_unit = cov_scaled / jnp.outer(scale, scale)
+    From the solver's own J^T J by Cholesky (in NumPy: b x b) when the test of
+    `inverse_cholesky_factor` passes (relative error ~ sqrt(eps) at most), else from the QR
+    of the scaled J, which does not square the condition number. Why: the QR of J cost
+    ~10 ms at N = 10,000 (position), a fifth of the whole solve, and compiling it (or the
+    small b x b algebra) ~0.2-0.3 s a calibration (docs/performance.md)."""
     x_final = x0.at[jnp.asarray(kept)].set(solution.x)
-    return cov_unit, singular, x_final, problem.data_residuals(x_final)
+    rows = _data_rows(problem, x_final)
+    scale = np.asarray(solution.scale)
+    unit_normal = np.asarray(solution.normal) / np.outer(scale, scale)
+    l_inv, accurate = _inverse_cholesky_host(unit_normal)
+    if accurate:
+        cov_scaled = l_inv.T @ l_inv
+        singular = np.sqrt(np.maximum(np.linalg.eigvalsh(unit_normal)[::-1], 0.0))
+    else:
+        cov_scaled, singular = (np.asarray(a) for a in _covariance_by_qr(solution))
+    cov_unit = cov_scaled / np.outer(scale, scale)
+    return cov_unit, singular, np.asarray(x_final), np.asarray(rows)
 
 
 @jax.jit

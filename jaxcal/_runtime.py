@@ -8,7 +8,9 @@ say how to turn it on (`require_x64`).
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
 from pathlib import Path
 
 import jax
@@ -20,6 +22,9 @@ import jax
 XLA_CPU_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS",)
 DEFAULT_CACHE_DIR = Path("~/.cache/jaxcal/xla")
+# glibc mallopt parameters (malloc.h): M_TRIM_THRESHOLD, M_MMAP_MAX, M_ARENA_MAX.
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+KEEP_FREED_BYTES = 1 << 30  # freed memory kept for reuse below this (not handed back)
 # Only compilations at least this long go to the persistent cache (small ones are cheaper to
 # redo than to read back).
 CACHE_MIN_COMPILE_SECONDS = 0.2
@@ -40,6 +45,7 @@ def configure_runtime(
     blas_threads: int | None = 1,
     cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
     cpu_devices: int | None = None,
+    allocator: bool = True,
 ) -> dict:
     """Set up this process for jaxcal's measured defaults; returns what was set.
 
@@ -63,8 +69,17 @@ def configure_runtime(
             method-2 trials of 100 configurations: 364-410 -> 737-884 trials/s). Everything
             else runs on the first device as before, with every core for its own operations.
             Effective only before JAX creates its CPU backend.
+        allocator: on Linux with glibc, have malloc keep large freed blocks for reuse (one
+            arena, no separate mappings, up to `KEEP_FREED_BYTES` kept) instead of mapping
+            fresh memory for each large buffer. Why: XLA allocates its large buffers anew at
+            every call; mapped fresh, each page is faulted in again (W of 100,000 poses, two
+            149 MB buffers: 72,664 page faults a call, about a third of its time; measured
+            2.3-2.8 -> 1.35-1.6 us per configuration). The process then keeps up to 1 GiB of
+            freed memory. Effective only before JAX starts its threads (call this first).
     """
     done: dict = {}
+    if allocator and sys.platform.startswith("linux") and _tune_glibc_malloc():
+        done["malloc"] = f"one arena, no mmap, trim above {KEEP_FREED_BYTES} bytes"
     user_devices = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
     if not user_devices and jax.config.jax_num_cpu_devices == -1:
         count = int(cpu_devices) if cpu_devices is not None else available_cores()
@@ -102,6 +117,17 @@ def configure_runtime(
                 )
                 done["compilation_cache"] = str(path)
     return done
+
+
+def _tune_glibc_malloc() -> bool:
+    """The `configure_runtime` allocator settings; False where there is no glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.gnu_get_libc_version  # noqa: B018 (glibc only)
+    except (OSError, AttributeError):
+        return False
+    settings = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, KEEP_FREED_BYTES))
+    return all(libc.mallopt(option, value) == 1 for option, value in settings)
 
 
 def x64_enabled() -> bool:
