@@ -29,7 +29,6 @@ from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, r
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
 from ._measurements import PLANE, Term, configuration_sizes
 from ._methods import analysis_configs, plane_starts, synthetic_term
-from ._observation import observation_matrix
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
 from ._robot import Robot, parameter_kind, with_point_tools, with_tool_points_of
@@ -71,13 +70,16 @@ def structural_identifiability(
     seed: int = 0,
     prefer=None,
     fixed=(),
+    synthetic: tuple[Term, ...] | None = None,
 ) -> Identifiability:
     """Identifiable parameters of the problem's methods (not of its particular data), chosen
     among the names not in ``fixed``.
 
     W is built from synthetic terms mirroring each of the problem's terms (same method, same
     planes and charts, same tools, same known distances) at ``n_configs`` random
-    constraint-satisfying configurations each.
+    constraint-satisfying configurations each (`synthetic_terms`), or at ``synthetic``: terms
+    drawn so for a robot with the same nominal terminal points (the same arm with its tools
+    written in another form).
     """
     require_x64("structural_identifiability")
     # Point tools first in the preference order (after the user's names): a point in frame n
@@ -91,17 +93,33 @@ def structural_identifiability(
         if parameter_kind(n) in ("x", "y", "z") and not n.startswith("base.")
     ]
     prefer = list(prefer or []) + [n for n in points if n not in (prefer or [])]
-    rng = np.random.default_rng(seed)
-    n_configs = n_configs or analysis_configs(robot)
-    synthetic = Problem(
-        robot.structure, tuple(synthetic_term(robot, t, n_configs, rng) for t in problem.terms)
-    )
+    if synthetic is None:
+        synthetic = synthetic_terms(robot, problem, n_configs, seed)
+    synthetic = Problem(robot.structure, tuple(synthetic))
     # The unknowns start from the problem's own reference planes, so charts and names agree.
     x = synthetic.initial_vector(robot)
-    w = observation_matrix(synthetic, x)
+    w = _analysis_jacobian(synthetic, x)
     return identify_base_parameters(
         np.asarray(w), synthetic.parameter_names, prefer=prefer, fixed=fixed
     )
+
+
+# The analysis's W is computed once per calibration at a few dozen configurations, so its
+# compile time is what counts: without LLVM's optimisation passes it compiles in half the
+# time (the Panda's point form, measured: 1.9 -> 1.0 s, tracing included) and runs in ~1 ms
+# instead of ~0.5; its entries agree with the optimised program's to 1 ulp.
+_analysis_jacobian = jax.jit(
+    lambda problem, x: jax.jacfwd(problem.residuals)(x),
+    compiler_options={"xla_backend_optimization_level": 0},
+)
+
+
+def synthetic_terms(robot: Robot, problem: Problem, n_configs=None, seed: int = 0):
+    """The synthetic terms of `structural_identifiability` (`synthetic_term` for each of the
+    problem's terms, ``n_configs`` each, default `analysis_configs`)."""
+    rng = np.random.default_rng(seed)
+    n_configs = n_configs or analysis_configs(robot)
+    return tuple(synthetic_term(robot, t, n_configs, rng) for t in problem.terms)
 
 
 def _unit_column_sines(w: jax.Array):
@@ -195,7 +213,9 @@ def _finish(problem: Problem, solution, x0: jax.Array, kept):
     ~10 ms at N = 10,000 (position), a fifth of the whole solve, and compiling it (or the
     small b x b algebra) ~0.2-0.3 s a calibration (docs/performance.md)."""
     x_final = x0.at[jnp.asarray(kept)].set(solution.x)
-    rows = _data_rows(problem, x_final)
+    # Without its prior: the data rows do not read it, and the same compiled program then
+    # serves the problem with and without one.
+    rows = _data_rows(problem.with_prior(None), x_final)
     scale = np.asarray(solution.scale)
     unit_normal = np.asarray(solution.normal) / np.outer(scale, scale)
     l_inv, accurate = _inverse_cholesky_host(unit_normal)
@@ -620,10 +640,17 @@ def calibrate(
     )
     problem = Problem(robot.structure, terms)
     fixed = fixed_names(problem.parameter_names, robot.parameter_names, free, fix)
+    synthetic = None
     if identifiability is None:
+        synthetic = synthetic_terms(robot, problem, seed=seed)
         identifiability = structural_identifiability(
-            robot, problem, seed=seed, prefer=prefer, fixed=fixed
+            robot, problem, seed=seed, prefer=prefer, fixed=fixed, synthetic=synthetic
         )
+    # The point form's analysis reuses these configurations (its terminal points are the
+    # file form's) when they are enough for it: drawing them (touches or common points found
+    # by Newton steps) compiles per robot structure, ~1.5 s of a cold calibration.
+    if analysis_configs(robot) < analysis_configs(regular):
+        synthetic = None
     if can_regularise and _polar_tool_floored(robot, identifiability):
         first = None
     else:
@@ -642,7 +669,9 @@ def calibrate(
         prior = PriorSpec.from_table(prior)
     spec = _tool_prior(robot, spec.merged(prior), regular)
     regular = Robot(regular.structure, regular.params, dataclasses.replace(robot.info, prior={}))
-    second = _calibrate_robot(regular, terms, identifiability=None, prior=spec, **settings)
+    second = _calibrate_robot(
+        regular, terms, identifiability=None, prior=spec, synthetic=synthetic, **settings
+    )
     why = (
         "cannot bring the point nearer the flange axis than |d|"
         if first is None
@@ -691,9 +720,10 @@ def _searched_in_vain(result: CalibrationResult) -> bool:
 
 def _calibrate_robot(
     robot: Robot, terms, *, solver, options, prefer, identifiability, seed, loss,
-    allow_weak_data, free, fix, prior, noise, plausible, strategy="robust",
+    allow_weak_data, free, fix, prior, noise, plausible, strategy="robust", synthetic=None,
 ) -> CalibrationResult:  # fmt: skip
-    """`calibrate` on the robot as given (its own tool forms)."""
+    """`calibrate` on the robot as given (its own tool forms); ``synthetic``: the structural
+    analysis's configurations, when given none (see `structural_identifiability`)."""
     require_x64("calibrate")
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; use 'lm' or 'gn'")
@@ -710,7 +740,7 @@ def _calibrate_robot(
     fixed = fixed_names(names, robot.parameter_names, free, fix)
     if identifiability is None:
         identifiability = structural_identifiability(
-            robot, problem, seed=seed, prefer=prefer, fixed=fixed
+            robot, problem, seed=seed, prefer=prefer, fixed=fixed, synthetic=synthetic
         )
     if tuple(identifiability.parameters) != tuple(names):
         raise ValueError("the identifiability analysis is for another problem's parameters")

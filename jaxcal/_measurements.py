@@ -398,7 +398,10 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
             distance = on_p if term.n_labels == 1 else jnp.where(term.labels == p, on_p, distance)
         return jnp.broadcast_to(distance, px.shape)[:, None]
     if term.method == POINT:
-        coords = jax.lax.optimization_barrier(terminal_points(structure, params, term))
+        tools = _tools_arg(structure, term)
+        zeros = jnp.zeros((term.n_configs, 3), dtype=term.joints.dtype)
+        points = position_rows(structure, params, term.joints.T, tools, zeros)
+        coords = (points[:, 0], points[:, 1], points[:, 2])
         means = _group_means(term, coords)
         if term.group_size:
             # Contiguous equal groups: each group's mean by a reshape, coordinate by

@@ -89,6 +89,10 @@ class _LinearProblem:
     def data_residuals(self, x):
         return self.jac @ x + self.r0
 
+    def with_prior(self, prior):
+        assert prior is None
+        return self
+
     def tree_flatten(self):
         return (self.jac, self.r0), None
 
