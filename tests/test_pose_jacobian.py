@@ -13,7 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from derivative_checks import FD_STEP, central_differences, jacobian_rev
+from derivative_checks import (
+    FD_STEP,
+    assert_tools_move_their_own_rows,
+    central_differences,
+    jacobian_rev,
+)
 
 import jaxcal
 from jaxcal._so3 import exp_so3, left_jacobian_inverse_entries, log_so3
@@ -93,12 +98,7 @@ def test_pose_rows_with_several_tools(sample_joints):
     poses = _poses(robot, q, ANGLES, np.random.default_rng(1), tools=tools)
     problem = _problem(robot, q, poses, tools=tools)
     w = _check(problem, problem.initial_vector(robot))
-    # A tool's parameters move only its own rows.
-    names = problem.parameter_names
-    rows = np.repeat(tools, 6)
-    for k, tool in enumerate(("probe", "pin")):
-        cols = [i for i, n in enumerate(names) if n.endswith("." + tool)]
-        assert cols and np.all(w[rows != k + 1][:, cols] == 0.0)
+    assert_tools_move_their_own_rows(w, problem.parameter_names, tools, 6, ("probe", "pin"))
 
 
 def test_pose_rows_in_joints_and_measurements(get_robot, sample_joints):

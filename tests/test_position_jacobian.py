@@ -13,7 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from derivative_checks import FD_STEP, central_differences, jacobian_rev
+from derivative_checks import (
+    FD_STEP,
+    assert_tools_move_their_own_rows,
+    central_differences,
+    jacobian_rev,
+)
 from test_pose_jacobian import TOOLS
 
 import jaxcal
@@ -55,12 +60,7 @@ def test_position_rows_with_several_tools(sample_joints):
     term = jaxcal.position_term(robot, q, positions, tools=tools)
     problem = jaxcal.Problem(robot.structure, (term,))
     w = _check(problem, problem.initial_vector(robot))
-    names = problem.parameter_names
-    rows = np.repeat(tools, 3)
-    for k, tool in enumerate(("probe", "pin")):
-        cols = [i for i, n in enumerate(names) if n.endswith("." + tool)]
-        assert cols and np.all(w[rows != k + 1][:, cols] == 0.0)
-        assert np.all(np.abs(w[rows == k + 1][:, cols]).max(axis=0) > 0.0)
+    assert_tools_move_their_own_rows(w, problem.parameter_names, tools, 3, ("probe", "pin"))
 
 
 def test_position_rows_in_joints_and_measurements(get_robot, sample_joints):
