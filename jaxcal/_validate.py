@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._measurements import PLANE, POINT, Term, _group_means, configuration_sizes, terminal_points
+from ._planes import chart_unknown_names, chart_unknowns, tls_plane
 from ._problem import Problem, solve_base
 from ._robot import Robot
 from ._runtime import require_x64
@@ -28,6 +29,41 @@ from ._solvers import STATUS_NAMES, SolverOptions
 def _fit_unknowns(problem: Problem, x0):
     kept = tuple(range(problem.n_unknowns))
     return solve_base(problem.restrict(kept, x0), SolverOptions(max_iterations=100), "lm")
+
+
+@jax.jit
+def _planes_by_tls(problem: Problem, x0):
+    """The unknown planes that best fit the terminal points with the robot held fixed, in
+    closed form: for distance rows n . P - d the least-squares plane is each plane's weighted
+    total-least-squares plane (`tls_plane`), written in its chart (`chart_unknowns`). What
+    `_fit_unknowns` converges to, without compiling a solve (~1.5 s of a cold
+    ``--holdout``)."""
+    unknowns, params = problem.split(x0)
+    values = []
+    for term, u in zip(problem.terms, unknowns, strict=True):
+        if term.method != PLANE:
+            values.append(u)
+            continue
+        points = jnp.stack(terminal_points(problem.structure, params, term), axis=-1)
+        for p, chart in enumerate(term.charts):
+            if not chart_unknown_names(0, chart):
+                continue
+            on_p = jnp.where(term.labels == p, term.weight, 0.0)
+            normal, offset = tls_plane(points, on_p, term.planes[p, :3])
+            values.append(chart_unknowns(term.planes[p], chart, normal, offset))
+    return jnp.concatenate(values)
+
+
+def _closed_form_applies(problem: Problem) -> bool:
+    """Whether every unknown is a plane with at least three touches (`_planes_by_tls`)."""
+    for term in problem.terms:
+        if term.n_unknowns and term.method != PLANE:
+            return False
+        if term.method == PLANE:
+            counts = np.bincount(np.asarray(term.labels), minlength=term.n_labels)
+            if np.any(counts < 3):
+                return False
+    return True
 
 
 @jax.jit
@@ -78,6 +114,9 @@ def validate(robot: Robot, terms, unknowns=None, method: str | None = None) -> d
         given = [np.asarray(u, dtype=np.float64) for u in unknowns]
         head = np.concatenate(given) if given else np.zeros(0)
         x0 = jnp.asarray(np.concatenate([head, np.asarray(robot.params)]))
+    elif problem.n_unknowns and _closed_form_applies(problem):
+        x0 = x0.at[: problem.n_unknowns].set(_planes_by_tls(problem, x0))
+        fit_status = "converged"  # the exact minimiser, in closed form
     elif problem.n_unknowns:
         solution = _fit_unknowns(problem, x0)
         x0 = x0.at[: problem.n_unknowns].set(solution.x)

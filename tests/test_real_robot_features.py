@@ -6,6 +6,7 @@ standards, held-out validation, and one-line errors for every new option."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -364,6 +365,40 @@ def test_validate_fits_only_the_unknown_plane(puma):
     term = jaxcal.plane_term(puma, data.joints, start, unknown=True)
     assert jaxcal.validate(real, term)["max"] < 1e-9
     assert jaxcal.validate(puma, term)["rms"] > 1e-4
+
+
+@pytest.mark.parametrize("chart", ["abc", "tilt"])
+def test_validate_plane_fit_in_closed_form_equals_the_solve_and_numpy(puma, chart):
+    """With the robot fixed, validate's planes (each plane's TLS plane, in closed form) are
+    the least-squares planes: the LM fit reaches the same, and so does NumPy's SVD of each
+    plane's centred terminal points (noisy touches of two planes)."""
+    from jaxcal._validate import _closed_form_applies, _fit_unknowns, _planes_by_tls
+
+    rng = np.random.default_rng(11)
+    real = perturb(puma, ErrorScale(2e-3, 2e-3), rng)
+    planes = {1: jaxcal.Plane.from_abc(0.3, 0.2, -1.5), 2: jaxcal.Plane.from_abc(0.5, -1.2, -0.8)}
+    data, _ = simulate_data(real, puma, "plane-unknown", 60, rng, Noise(sensor=3e-4), planes=planes)
+    start = {k: jaxcal.Plane.from_abc(*(np.asarray(p.abc()) * 1.02)) for k, p in planes.items()}
+    term = jaxcal.plane_term(puma, data.joints, start, unknown=True, plane_ids=data.ids)
+    term = dataclasses.replace(term, charts=(chart,) * term.n_labels)
+    problem = jaxcal.Problem(puma.structure, (term,))
+    x0 = problem.initial_vector(puma)
+    assert _closed_form_applies(problem)
+    closed = np.asarray(_planes_by_tls(problem, x0))
+    solved = _fit_unknowns(problem, x0)
+    assert int(solved.status) == 1
+    np.testing.assert_allclose(closed, np.asarray(solved.x), rtol=1e-7, atol=1e-9)
+    points = np.asarray(jaxcal.terminal_point(puma, data.joints))
+    fitted = term.planes_at(closed)
+    for p, (_, plane, _) in enumerate(fitted):
+        on = points[np.asarray(term.labels) == p]
+        centred = on - on.mean(axis=0)
+        normal = np.linalg.svd(centred)[2][-1]
+        normal *= np.sign(normal @ np.asarray(plane.normal))
+        np.testing.assert_allclose(plane.normal, normal, atol=1e-9)
+        assert plane.offset == pytest.approx(normal @ on.mean(axis=0), abs=1e-9)
+    report = jaxcal.validate(puma, term)
+    assert report["fit_status"] == "converged" and report["rms"] > 1e-4
 
 
 def test_holdout_keeps_configurations_out_and_scores_them(puma, tmp_path):
