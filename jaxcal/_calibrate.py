@@ -39,6 +39,7 @@ from ._solvers import (
     STATUS_MESSAGES,
     STATUS_NAMES,
     SolverOptions,
+    condition_bound,
     normal_equations_limit,
 )
 
@@ -144,8 +145,7 @@ def _inverse_cholesky_host(a: np.ndarray) -> tuple[np.ndarray, bool]:
         l_inv = np.linalg.inv(np.linalg.cholesky(a))
     except np.linalg.LinAlgError:
         return np.full_like(a, np.nan), False
-    bound = np.abs(a).sum(axis=0).max() * np.abs(l_inv).sum(axis=1).max()
-    condition = bound * np.abs(l_inv).sum(axis=0).max()
+    condition = condition_bound(a, l_inv, np)
     return l_inv, bool(np.isfinite(condition) and condition <= normal_equations_limit())
 
 

@@ -286,8 +286,7 @@ def pose_rows(structure: RobotStructure, params, joints, tools, targets) -> jax.
     world-frame rotation vector). ``joints`` (n_joints, n_configs); ``tools`` None, an index
     or one per configuration. Differentiable in params, joints and targets; its derivatives
     are analytic (`_frame_rows_jvp`)."""
-    static = "rows" if tools is not None and not isinstance(tools, int) else tools
-    rows = tools if static == "rows" else None
+    static, rows = _split_tools(tools)
     return _frame_rows(structure, static, True, params, joints, rows, targets)
 
 
@@ -295,15 +294,24 @@ def position_rows(structure: RobotStructure, params, joints, tools, targets) -> 
     """The position residual (n_configs, 3): P(q) - P_measured, with the pose residual's
     analytic derivatives (`_frame_rows_jvp`, its three position rows). Arguments as
     `pose_rows`; ``targets`` (n_configs, 3)."""
-    static = "rows" if tools is not None and not isinstance(tools, int) else tools
-    rows = tools if static == "rows" else None
+    static, rows = _split_tools(tools)
     return _frame_rows(structure, static, False, params, joints, rows, targets)
+
+
+def _split_tools(tools):
+    """(static part, traced part) of a tools argument for `_frame_rows`: None or one tool
+    index is static; an index per configuration is traced ("rows")."""
+    if tools is not None and not isinstance(tools, int):
+        return "rows", tools
+    return tools, None
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _frame_rows(structure, static_tools, orientation, params, joints, rows, targets):
     tools = rows if static_tools == "rows" else static_tools
     if not orientation:
+        # The barrier keeps XLA from recomputing the whole chain once per stacked component
+        # (measured: 50x slower inside the vmapped sweeps without it).
         px, py, pz = jax.lax.optimization_barrier(terminal_xyz(structure, params, joints, tools))
         return jnp.stack([px - targets[:, 0], py - targets[:, 1], pz - targets[:, 2]], axis=-1)
     # The barrier makes XLA compute the frame once instead of once per consumer entry.

@@ -162,11 +162,16 @@ def inverse_cholesky_factor(a: jax.Array) -> tuple[jax.Array, jax.Array]:
     eye = jnp.eye(a.shape[0], dtype=a.dtype)
     chol = jnp.linalg.cholesky(a)
     l_inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
-    inverse_norm = jnp.max(jnp.sum(jnp.abs(l_inv), axis=1)) * jnp.max(
-        jnp.sum(jnp.abs(l_inv), axis=0)
-    )
-    condition = jnp.max(jnp.sum(jnp.abs(a), axis=0)) * inverse_norm
+    condition = condition_bound(a, l_inv, jnp)
     return l_inv, jnp.isfinite(condition) & (condition <= normal_equations_limit(a.dtype))
+
+
+def condition_bound(a, l_inv, xp=jnp):
+    """|a|_1 |L^-1|_inf |L^-1|_1, an upper bound on the 1-norm condition number of a = L L^T
+    (|a^-1|_1 = |L^-T L^-1|_1 <= |L^-1|_inf |L^-1|_1); ``xp``: jax.numpy, or NumPy for
+    matrices read back to the host (`_calibrate`)."""
+    inverse_norm = xp.max(xp.sum(xp.abs(l_inv), axis=1)) * xp.max(xp.sum(xp.abs(l_inv), axis=0))
+    return xp.max(xp.sum(xp.abs(a), axis=0)) * inverse_norm
 
 
 def _damped_step(jacobian_t, residuals, normal, gradient, scale, damping):
