@@ -31,8 +31,14 @@ from ._measurements import PLANE, Term, configuration_sizes
 from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
-from ._robot import Robot, parameter_kind, with_point_tools, with_tool_points_of
-from ._runtime import require_x64
+from ._robot import (
+    Robot,
+    parameter_kind,
+    point_form_jacobian,
+    with_point_tools,
+    with_tool_points_of,
+)
+from ._runtime import QUICK_COMPILE, require_x64
 from ._solvers import (
     CONVERGED,
     SOLVERS,
@@ -83,6 +89,29 @@ def structural_identifiability(
     written in another form).
     """
     require_x64("structural_identifiability")
+    w, names = analysis_matrix(robot, problem, n_configs, seed, synthetic)
+    return _base_choice(robot, w, names, prefer, fixed)
+
+
+def analysis_matrix(
+    robot: Robot,
+    problem: Problem,
+    n_configs: int | None = None,
+    seed: int = 0,
+    synthetic: tuple[Term, ...] | None = None,
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The W of `structural_identifiability` and its column names (the problem's
+    `parameter_names`), at the nominal robot and the synthetic terms."""
+    if synthetic is None:
+        synthetic = synthetic_terms(robot, problem, n_configs, seed)
+    synthetic = Problem(robot.structure, tuple(synthetic))
+    # The unknowns start from the problem's own reference planes, so charts and names agree.
+    x = synthetic.initial_vector(robot)
+    return np.asarray(_analysis_jacobian(synthetic, x)), synthetic.parameter_names
+
+
+def _base_choice(robot: Robot, w, names, prefer, fixed) -> Identifiability:
+    """The rank analysis of an analysis W, with the point tools' coordinates preferred."""
     # Point tools first in the preference order (after the user's names): a point in frame n
     # moves with theta_n and r_n, so the analysis must drop those (they only turn or slide
     # the points about z_n) rather than a coordinate of a point, which would leave theta_n to
@@ -94,14 +123,26 @@ def structural_identifiability(
         if parameter_kind(n) in ("x", "y", "z") and not n.startswith("base.")
     ]
     prefer = list(prefer or []) + [n for n in points if n not in (prefer or [])]
-    if synthetic is None:
-        synthetic = synthetic_terms(robot, problem, n_configs, seed)
-    synthetic = Problem(robot.structure, tuple(synthetic))
-    # The unknowns start from the problem's own reference planes, so charts and names agree.
-    x = synthetic.initial_vector(robot)
-    w = _analysis_jacobian(synthetic, x)
-    return identify_base_parameters(
-        np.asarray(w), synthetic.parameter_names, prefer=prefer, fixed=fixed
+    return identify_base_parameters(w, names, prefer=prefer, fixed=fixed)
+
+
+def _analyses_through_points(
+    robot: Robot, regular: Robot, problem: Problem, synthetic, prefer, free, fix
+) -> tuple[Identifiability, Identifiability]:
+    """The structural analyses of the file's tool form and of its point form
+    (`with_point_tools`) from one compiled W, the point form's: for data that see only the
+    terminal point, the file form's W is the point form's times `point_form_jacobian`
+    (chain rule; equal to its own jacfwd to rounding, tests/test_real_robot_features.py).
+    A second analysis program cost ~1 s of a cold calibration's compiling."""
+    regular_problem = Problem(regular.structure, problem.terms)
+    w_points, names_points = analysis_matrix(regular, regular_problem, synthetic=synthetic)
+    k = problem.n_unknowns
+    w_file = np.concatenate([w_points[:, :k], w_points[:, k:] @ point_form_jacobian(robot)], axis=1)
+    file_fixed = fixed_names(problem.parameter_names, robot.parameter_names, free, fix)
+    points_fixed = fixed_names(names_points, regular.parameter_names, free, fix)
+    return (
+        _base_choice(robot, w_file, problem.parameter_names, prefer, file_fixed),
+        _base_choice(regular, w_points, names_points, prefer, points_fixed),
     )
 
 
@@ -110,8 +151,7 @@ def structural_identifiability(
 # time (the Panda's point form, measured: 1.9 -> 1.0 s, tracing included) and runs in ~1 ms
 # instead of ~0.5; its entries agree with the optimised program's to 1 ulp.
 _analysis_jacobian = jax.jit(
-    lambda problem, x: jax.jacfwd(problem.residuals)(x),
-    compiler_options={"xla_backend_optimization_level": 0},
+    lambda problem, x: jax.jacfwd(problem.residuals)(x), compiler_options=QUICK_COMPILE
 )
 
 
@@ -189,10 +229,22 @@ def _excitation(problem: Problem, x0: jax.Array, kept, normal_initial: jax.Array
 
 # Compile time matters as much as run time for a command-line calibration (a cold run on a
 # measured data set was 25 s of compiling, for 0.1 s of solving): every solve of a
-# calibration (the first, the noise and robust-loss rounds) goes through this one compiled
+# calibration (the first, the noise and robust-loss rounds) goes through one compiled
 # function, started from an explicit x0 so that the traced program is always the same.
-_solve_jit = jax.jit(solve_base, static_argnames=("solver",))
-_data_rows = jax.jit(lambda problem, x: problem.data_residuals(x))
+_solve_optimised = jax.jit(solve_base, static_argnames=("solver",))
+_solve_quick = jax.jit(solve_base, static_argnames=("solver",), compiler_options=QUICK_COMPILE)
+# Up to this many rows (data and prior) a calibration's solve is compiled without LLVM's
+# optimisation passes: measured on the PUMA 560 (LM, warm, one process per setting), 100
+# positions or a measured Panda's ~190 rows solve 3-60 ms slower and compile 0.7-1.9 s
+# faster; at 1,000 plane touches the slower solve (14 -> 22 ms) would cost a study or a
+# benchmark loop more than the compile saves once.
+SMALL_SOLVE_ROWS = 600
+_data_rows = jax.jit(lambda problem, x: problem.data_residuals(x), compiler_options=QUICK_COMPILE)
+
+
+def _solve_program(problem: Problem):
+    """The compiled solve for this problem's size (`SMALL_SOLVE_ROWS`)."""
+    return _solve_quick if problem.n_rows <= SMALL_SOLVE_ROWS else _solve_optimised
 
 
 @jax.jit
@@ -228,7 +280,7 @@ def _finish(problem: Problem, solution, x0: jax.Array, kept):
     return cov_unit, singular, np.asarray(x_final), np.asarray(rows)
 
 
-@jax.jit
+@partial(jax.jit, compiler_options=QUICK_COMPILE)
 def _sizes(problem: Problem, x0, x1):
     """Per term, the configuration sizes (and pose orientation sizes) at x0 and at x1."""
     out = []
@@ -641,16 +693,22 @@ def calibrate(
     problem = Problem(robot.structure, terms)
     fixed = fixed_names(problem.parameter_names, robot.parameter_names, free, fix)
     synthetic = None
+    regular_identifiability = None
     if identifiability is None:
         synthetic = synthetic_terms(robot, problem, seed=seed)
-        identifiability = structural_identifiability(
-            robot, problem, seed=seed, prefer=prefer, fixed=fixed, synthetic=synthetic
-        )
-    # The point form's analysis reuses these configurations (its terminal points are the
-    # file form's) when they are enough for it: drawing them (touches or common points found
-    # by Newton steps) compiles per robot structure, ~1.5 s of a cold calibration.
-    if analysis_configs(robot) < analysis_configs(regular):
-        synthetic = None
+        # The point form's analysis uses these configurations too (its terminal points are
+        # the file form's) when they are enough for it: drawing them (touches or common
+        # points found by Newton steps) compiles per robot structure, ~1.5 s cold.
+        if can_regularise and analysis_configs(robot) >= analysis_configs(regular):
+            identifiability, regular_identifiability = _analyses_through_points(
+                robot, regular, problem, synthetic, prefer, free, fix
+            )
+        else:
+            identifiability = structural_identifiability(
+                robot, problem, seed=seed, prefer=prefer, fixed=fixed, synthetic=synthetic
+            )
+            if analysis_configs(robot) < analysis_configs(regular):
+                synthetic = None
     if can_regularise and _polar_tool_floored(robot, identifiability):
         first = None
     else:
@@ -670,8 +728,9 @@ def calibrate(
     spec = _tool_prior(robot, spec.merged(prior), regular)
     regular = Robot(regular.structure, regular.params, dataclasses.replace(robot.info, prior={}))
     second = _calibrate_robot(
-        regular, terms, identifiability=None, prior=spec, synthetic=synthetic, **settings
-    )
+        regular, terms, identifiability=regular_identifiability, prior=spec,
+        synthetic=synthetic, **settings,
+    )  # fmt: skip
     why = (
         "cannot bring the point nearer the flange axis than |d|"
         if first is None
@@ -782,7 +841,8 @@ def _calibrate_robot(
     row_scale = 1.0 / noise if noise is not None else 1.0
     check = not allow_weak_data and not prior_kept
     solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
-    solution = _solve_jit(solved.restrict(kept, x0), options, solver, x0[jnp.asarray(kept)])
+    solve_jit = _solve_program(solved)
+    solution = solve_jit(solved.restrict(kept, x0), options, solver, x0[jnp.asarray(kept)])
     # Refuse weak data before anything else is read back. The solve starts at x0 over the
     # same rows, so its first J^T J is the data's (no prior rows when checking).
     fast = _excitation(solved, x0, kept, solution.normal_initial) if check else None
@@ -794,7 +854,7 @@ def _calibrate_robot(
     robust = strategy == "robust" and applies(solved, solver)
     if robust:
         solution, x_ref, search = robust_host(
-            robot, solved, identifiability, x0, solution, options, solver, _solve_jit,
+            robot, solved, identifiability, x0, solution, options, solver, solve_jit,
             seed=seed, unit=row_scale, noise=noise,
         )  # fmt: skip
     iterations = int(solution.iterations)
@@ -813,7 +873,7 @@ def _calibrate_robot(
             for _ in range(_NOISE_ROUNDS):
                 scale = 1.0 / estimate
                 trial = _scaled(problem, base_weights, scale).with_prior(prior_rows)
-                solution = _solve_jit(trial.restrict(kept, x0), options, solver, solution.x)
+                solution = solve_jit(trial.restrict(kept, x0), options, solver, solution.x)
                 rounds += int(solution.iterations)
                 cov_unit, singular, _, rows = jax.device_get(_finish(trial, solution, x0, kept))
                 variance = np.diagonal(cov_unit)
@@ -830,7 +890,7 @@ def _calibrate_robot(
                     break
             scale = 1.0 / estimate
             trial = _scaled(problem, base_weights, scale).with_prior(prior_rows)
-            solution = _solve_jit(trial.restrict(kept, x0), options, solver, solution.x)
+            solution = solve_jit(trial.restrict(kept, x0), options, solver, solution.x)
             rounds += int(solution.iterations)
             _, singular, _, _ = jax.device_get(_finish(trial, solution, x0, kept))
             log_det = 2.0 * np.sum(np.log(np.maximum(singular, 1e-300))) + 2.0 * np.sum(
@@ -870,7 +930,7 @@ def _calibrate_robot(
                 base * np.sqrt(w) for base, w in zip(base_weights, robust_weights, strict=True)
             ]
             solved = _scaled(problem, weights, row_scale).with_prior(prior_rows)
-            solution = _solve_jit(solved.restrict(kept, x_ref), options, solver, solution.x)
+            solution = solve_jit(solved.restrict(kept, x_ref), options, solver, solution.x)
             iterations += int(solution.iterations)
         for t_index, w in enumerate(robust_weights):
             for row in np.flatnonzero(w < 0.5):

@@ -492,6 +492,45 @@ def with_point_tools(robot: Robot) -> Robot:
     return Robot(regular, jnp.asarray(np.array(values), dtype=jnp.float64), robot.info)
 
 
+def point_form_jacobian(robot: Robot) -> np.ndarray:
+    """d(`with_point_tools`(robot).params) / d(robot.params), shape (n_regular, n_params).
+
+    The chain's parameters map to themselves; each tool's point p = Rz(gamma) l with
+    l = [d, -sin(alpha) r, cos(alpha) r + b] (`_tool_point`) differentiates to
+    dp/dd = Rz(gamma) e_x, dp/dr = Rz(gamma) [0, -sin(alpha), cos(alpha)],
+    dp/dalpha = Rz(gamma) [0, -cos(alpha) r, -sin(alpha) r], dp/db = e_z,
+    dp/dgamma = e_z x p, and dp/dtheta = 0 (theta turns the tool about its own origin). So
+    for data that see only the terminal point the file form's W is the point form's W times
+    this matrix (chain rule), with no second compiled analysis."""
+    structure = robot.structure
+    n_chain = structure.n_params - sum(len(t.parameter_kinds()) for t in structure.tools)
+    rows = n_chain + 3 * len(structure.tools)
+    out = np.zeros((rows, structure.n_params))
+    out[:n_chain, :n_chain] = np.eye(n_chain)
+    for k, tool in enumerate(structure.tools):
+        index = _tool_indices(structure, k)
+        block = out[n_chain + 3 * k : n_chain + 3 * k + 3]
+        if tool.kind == TOOL_POINT:
+            block[:, index] = np.eye(3)
+            continue
+        values = _tool_values(robot, k)
+        alpha, r, gamma = values["alpha"], values["r"], values.get("gamma", 0.0)
+        c, s = math.cos(gamma), math.sin(gamma)
+        turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        point = _tool_point(tool.kind, values)
+        columns = {
+            "d": turn @ np.array([1.0, 0.0, 0.0]),
+            "r": turn @ np.array([0.0, -math.sin(alpha), math.cos(alpha)]),
+            "alpha": turn @ np.array([0.0, -math.cos(alpha) * r, -math.sin(alpha) * r]),
+            "b": np.array([0.0, 0.0, 1.0]),
+            "gamma": np.array([-point[1], point[0], 0.0]),
+            "theta": np.zeros(3),
+        }
+        for kind, i in zip(tool.parameter_kinds(), index, strict=True):
+            block[:, i] = columns[kind]
+    return out
+
+
 def with_tool_points_of(template: Robot, points: Robot) -> Robot:
     """``template``'s structure (its tool forms) with the chain of ``points`` (a robot from
     `with_point_tools`) and each tool moved to put its origin at ``points``' tool point: the

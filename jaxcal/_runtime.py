@@ -28,6 +28,12 @@ KEEP_FREED_BYTES = 1 << 30  # freed memory kept for reuse below this (not handed
 # Only compilations at least this long go to the persistent cache (small ones are cheaper to
 # redo than to read back).
 CACHE_MIN_COMPILE_SECONDS = 0.2
+# XLA compiler options for programs that run once or a few times per command on small data
+# (the set-up projections, the structural analysis's W, report sizes, the solve of a
+# calibration of a few hundred rows): without LLVM's optimisation passes they compile in
+# about half the time, where their run time is milliseconds either way (measured in
+# docs/performance.md, "Cold calibrations"). The results agree to rounding.
+QUICK_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def available_cores() -> int:

@@ -19,6 +19,7 @@ import numpy as np
 
 from ._kinematics import chain, point_and_joint_jacobian
 from ._robot import Robot, RobotStructure
+from ._runtime import QUICK_COMPILE
 
 _PROJECTION_STEPS = 40
 
@@ -114,6 +115,17 @@ def _project_to_points(
     return joints, jnp.sqrt(jnp.sum(err**2, axis=-1))
 
 
+# The host-side draws below (a structural analysis's synthetic configurations) run once per
+# calibration on a few hundred configurations: compiled quick (`QUICK_COMPILE`). The plain
+# projections stay nestable in the simulator's own compiled draws.
+_planes_once = jax.jit(
+    _project_to_planes, static_argnums=0, static_argnames="steps", compiler_options=QUICK_COMPILE
+)
+_points_once = jax.jit(
+    _project_to_points, static_argnums=0, static_argnames="steps", compiler_options=QUICK_COMPILE
+)
+
+
 def _bucket(size: int) -> int:
     """Batch sizes rounded up to a power of two (at least 64): few shapes, few compiles."""
     return max(64, 1 << (int(size) - 1).bit_length())
@@ -172,7 +184,7 @@ def joints_on_planes(
     tools = np.zeros(n, dtype=np.int32) if tools is None else np.asarray(tools, dtype=np.int32)
 
     def project(idx, start):
-        q, gap = _project_to_planes(
+        q, gap = _planes_once(
             robot.structure,
             robot.params,
             jnp.asarray(start),
@@ -209,7 +221,7 @@ def joints_meeting(
     tools = np.zeros(n, dtype=np.int32) if tools is None else np.asarray(tools, dtype=np.int32)
 
     def project(idx, start):
-        q, gap = _project_to_points(
+        q, gap = _points_once(
             robot.structure,
             robot.params,
             jnp.asarray(start),

@@ -13,6 +13,8 @@ the point method, a distance anchor) are the only things fitted, with the robot 
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,17 +23,17 @@ from ._measurements import PLANE, POINT, Term, _group_means, configuration_sizes
 from ._planes import chart_unknown_names, chart_unknowns, tls_plane
 from ._problem import Problem, solve_base
 from ._robot import Robot
-from ._runtime import require_x64
+from ._runtime import QUICK_COMPILE, require_x64
 from ._solvers import STATUS_NAMES, SolverOptions
 
 
-@jax.jit
+@partial(jax.jit, compiler_options=QUICK_COMPILE)
 def _fit_unknowns(problem: Problem, x0):
     kept = tuple(range(problem.n_unknowns))
     return solve_base(problem.restrict(kept, x0), SolverOptions(max_iterations=100), "lm")
 
 
-@jax.jit
+@partial(jax.jit, compiler_options=QUICK_COMPILE)
 def _planes_by_tls(problem: Problem, x0):
     """The unknown planes that best fit the terminal points with the robot held fixed, in
     closed form: for distance rows n . P - d the least-squares plane is each plane's weighted
@@ -66,7 +68,7 @@ def _closed_form_applies(problem: Problem) -> bool:
     return True
 
 
-@jax.jit
+@partial(jax.jit, compiler_options=QUICK_COMPILE)
 def _sizes(problem: Problem, x):
     unknowns, params = problem.split(x)
     return [

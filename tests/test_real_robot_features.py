@@ -491,3 +491,83 @@ def test_prior_table_in_the_robot_file(tmp_path, puma):
     )
     override = jaxcal.calibrate(robot, term, noise=1e-5, prior=jaxcal.PriorSpec(length=0.01))
     assert override.prior["d3"] == 0.01
+
+
+POLAR_TOOLS = dict(
+    ARM,
+    tool=[
+        {"name": "probe", "gamma": 25.0, "b": 0.02, "alpha": 12.0, "d": 0.013, "theta": 30.0,
+         "r": 0.09},
+        {"name": "ball", "alpha": -8.0, "d": 0.004, "theta": 0.0, "r": 0.11},
+        {"name": "smr", "point": [0.01, -0.02, 0.07]},
+    ],
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("method", ["position", "plane-unknown"])
+def test_file_form_analysis_w_is_the_point_forms_times_the_tool_jacobian(method, perturb):
+    """The file form's structural W, derived from the point form's by the chain rule
+    (`point_form_jacobian`: general, polar and point tools), equals the file form's own
+    jacfwd at the same configurations."""
+    from jaxcal._calibrate import analysis_matrix, synthetic_terms
+    from jaxcal._robot import point_form_jacobian, with_point_tools
+
+    robot = perturb(jaxcal.robot_from_dict(POLAR_TOOLS), seed=8, scale=0.5)
+    rng = np.random.default_rng(2)
+    q = rng.uniform(-1.2, 1.2, (30, 6))
+    tools = np.arange(30) % 3
+    if method == "position":
+        term = jaxcal.position_term(robot, q, rng.normal(size=(30, 3)), tools=tools)
+    else:
+        normal = np.array([0.2, -0.3, 1.0]) / np.linalg.norm([0.2, -0.3, 1.0])
+        term = jaxcal.plane_term(robot, q, {0: (normal, 0.3)}, unknown=True, tools=tools)
+    problem = jaxcal.Problem(robot.structure, (term,))
+    synthetic = synthetic_terms(robot, problem)
+    own, names = analysis_matrix(robot, problem, synthetic=synthetic)
+    regular = with_point_tools(robot)
+    points, _ = analysis_matrix(
+        regular, jaxcal.Problem(regular.structure, (term,)), synthetic=synthetic
+    )
+    k = problem.n_unknowns
+    derived = np.concatenate([points[:, :k], points[:, k:] @ point_form_jacobian(robot)], 1)
+    assert names == problem.parameter_names and derived.shape == own.shape
+    np.testing.assert_allclose(derived, own, rtol=0, atol=1e-12 * np.max(np.abs(own)))
+    # theta of a frame tool turns it about its own origin: no column at all.
+    theta = names.index("theta7.ball")
+    assert np.max(np.abs(derived[:, theta])) == 0.0
+
+
+def test_a_floored_polar_tool_is_calibrated_as_its_point(puma):
+    """A nominal polar tool with alpha != 0 loses d in the rank analysis; held at a nominal
+    13 mm it cannot bring the point nearer axis 6 than 13 mm, where the real one is ~5 mm
+    off. calibrate identifies the tool as a point instead and writes it back in the file's
+    form: the real robot's points, to the noise-free data's precision."""
+    nominal = puma.with_params(_set(puma, {"alpha7": 0.1, "d7": 0.013, "r7": 0.12}))
+    real = nominal.with_params(_set(nominal, {"alpha7": 0.02, "d7": 0.005, "theta2": 0.003}))
+    rng = np.random.default_rng(11)
+    q = rng.uniform(*nominal.joint_bounds(), size=(80, 6))
+    targets = np.asarray(jaxcal.terminal_point(real, q))
+    ident = jaxcal.structural_identifiability(
+        nominal, jaxcal.Problem(nominal.structure, (jaxcal.position_term(nominal, q, targets),))
+    )
+    assert "d7" in ident.non_identifiable and "alpha7" in ident.identifiable
+    train = jaxcal.position_term(nominal, q[:60], targets[:60])
+    result = jaxcal.calibrate(nominal, train)
+    assert result.status == "converged" and result.tool_form == "point"
+    assert result.robot.structure == nominal.structure
+    held = np.linalg.norm(
+        np.asarray(jaxcal.terminal_point(result.robot, q[60:])) - targets[60:], axis=1
+    )
+    assert np.max(held) < 1e-9
+    nominal_error = np.linalg.norm(
+        np.asarray(jaxcal.terminal_point(nominal, q[60:])) - targets[60:], axis=1
+    )
+    assert np.min(nominal_error) > 1e-3
+
+
+def _set(robot, values):
+    """The robot's parameter vector with the named entries replaced (radians, metres)."""
+    params = np.asarray(robot.params).copy()
+    for name, value in values.items():
+        params[robot.parameter_names.index(name)] = value
+    return params
