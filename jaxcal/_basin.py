@@ -61,10 +61,11 @@ import numpy as np
 from ._kinematics import _tool_point, terminal_xyz
 from ._measurements import PLANE, _plane_geometry, terminal_points
 from ._methods import analysis_configs, synthetic_term
-from ._observation import observation_matrix
+from ._observation import analysis_jacobian
 from ._planes import chart_unknowns, tls_plane
 from ._problem import Problem, solve_base
 from ._robot import REVOLUTE
+from ._runtime import QUICK_COMPILE
 from ._solvers import CONVERGED, MAX_ITERATIONS, STATUS_NAMES, Solution, levenberg_marquardt
 
 STRATEGIES = ("robust", "plain")
@@ -165,7 +166,7 @@ def scale_is_gauge(robot, problem: Problem, free, scale, seed: int = 0) -> bool:
     synthetic = Problem(
         robot.structure, tuple(synthetic_term(robot, t, n_configs, rng) for t in problem.terms)
     )
-    w = np.asarray(observation_matrix(synthetic, synthetic.initial_vector(robot)))
+    w = np.asarray(analysis_jacobian(synthetic, synthetic.initial_vector(robot)))
 
     def rank(a):
         norms = np.linalg.norm(a, axis=0)
@@ -569,8 +570,14 @@ def robust_solve(
     return solution, x, dict(folded=folded, searched=searched_any, scale=s, **info)
 
 
-_flatness_jit = jax.jit(flatness)
-_search_jit = jax.jit(search_and_regauge, static_argnames=("plan",))
+_flatness_jit = jax.jit(flatness, compiler_options=QUICK_COMPILE)
+# Both run once or twice per planar calibration without a prior (the Monte Carlo trial traces
+# them inside its own program instead): compiled quick, the search 5.5 -> 3.8 s cold on 276
+# touches of three planes, for ~0.5 s more of searching (docs/performance.md).
+# Both run once or twice per planar calibration without a prior (the Monte Carlo trial traces
+# them inside its own program instead): compiled quick, the search 5.5 -> 3.8 s cold on 276
+# touches of three planes, for ~0.5 s more of searching (docs/performance.md).
+_search_jit = jax.jit(search_and_regauge, static_argnames=("plan",), compiler_options=QUICK_COMPILE)
 
 
 def robust_host(

@@ -29,6 +29,7 @@ from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, r
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
 from ._measurements import PLANE, Term, configuration_sizes
 from ._methods import analysis_configs, plane_starts, synthetic_term
+from ._observation import analysis_jacobian
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
 from ._robot import (
@@ -107,7 +108,7 @@ def analysis_matrix(
     synthetic = Problem(robot.structure, tuple(synthetic))
     # The unknowns start from the problem's own reference planes, so charts and names agree.
     x = synthetic.initial_vector(robot)
-    return np.asarray(_analysis_jacobian(synthetic, x)), synthetic.parameter_names
+    return np.asarray(analysis_jacobian(synthetic, x)), synthetic.parameter_names
 
 
 def _base_choice(robot: Robot, w, names, prefer, fixed) -> Identifiability:
@@ -144,15 +145,6 @@ def _analyses_through_points(
         _base_choice(robot, w_file, problem.parameter_names, prefer, file_fixed),
         _base_choice(regular, w_points, names_points, prefer, points_fixed),
     )
-
-
-# The analysis's W is computed once per calibration at a few dozen configurations, so its
-# compile time is what counts: without LLVM's optimisation passes it compiles in half the
-# time (the Panda's point form, measured: 1.9 -> 1.0 s, tracing included) and runs in ~1 ms
-# instead of ~0.5; its entries agree with the optimised program's to 1 ulp.
-_analysis_jacobian = jax.jit(
-    lambda problem, x: jax.jacfwd(problem.residuals)(x), compiler_options=QUICK_COMPILE
-)
 
 
 def synthetic_terms(robot: Robot, problem: Problem, n_configs=None, seed: int = 0):

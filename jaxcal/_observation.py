@@ -12,12 +12,19 @@ import jax
 import jax.numpy as jnp
 
 from ._problem import Problem
-from ._runtime import require_x64
+from ._runtime import QUICK_COMPILE, require_x64
 
 
 @jax.jit
 def _jacobian(problem: Problem, x: jax.Array) -> jax.Array:
     return jax.jacfwd(problem.residuals)(x)
+
+
+# A structural analysis's W is computed once per calibration at a few dozen configurations,
+# so its compile time is what counts: without LLVM's optimisation passes it compiles in half
+# the time (the Panda's point form, measured: 1.9 -> 1.0 s, tracing included) and runs in
+# ~1 ms instead of ~0.5; its entries agree with the optimised program's to 1 ulp.
+analysis_jacobian = jax.jit(_jacobian, compiler_options=QUICK_COMPILE)
 
 
 def observation_matrix(problem: Problem, x=None, robot=None) -> jax.Array:
