@@ -225,18 +225,30 @@ def _excitation(problem: Problem, x0: jax.Array, kept, normal_initial: jax.Array
 # function, started from an explicit x0 so that the traced program is always the same.
 _solve_optimised = jax.jit(solve_base, static_argnames=("solver",))
 _solve_quick = jax.jit(solve_base, static_argnames=("solver",), compiler_options=QUICK_COMPILE)
-# Up to this many rows (data and prior) a calibration's solve is compiled without LLVM's
-# optimisation passes: measured on the PUMA 560 (LM, warm, one process per setting), 100
-# positions or a measured Panda's ~190 rows solve 3-60 ms slower and compile 0.7-1.9 s
-# faster; at 1,000 plane touches the slower solve (14 -> 22 ms) would cost a study or a
-# benchmark loop more than the compile saves once.
-SMALL_SOLVE_ROWS = 600
-_data_rows = jax.jit(lambda problem, x: problem.data_residuals(x), compiler_options=QUICK_COMPILE)
+# Up to this many rows (data and prior) a calibration's programs (the solve, the data rows,
+# the report's sizes) are compiled without LLVM's optimisation passes. Measured on the PUMA
+# 560 (LM, warm, one process per setting): 100 positions or a measured Panda's ~190 rows
+# solve 3-60 ms slower and compile 0.7-1.9 s faster; at 1,000 plane touches the slower solve
+# (14 -> 22 ms) would cost a study or a benchmark loop more than the compile saves once, and
+# 10,000 poses' data rows take 26 ms instead of 9 at each of their three evaluations.
+SMALL_PROBLEM_ROWS = 600
+_rows_optimised = jax.jit(lambda problem, x: problem.data_residuals(x))
+_rows_quick = jax.jit(lambda problem, x: problem.data_residuals(x), compiler_options=QUICK_COMPILE)
+
+
+def _small(problem: Problem) -> bool:
+    """Whether the problem is small enough for quickly compiled programs (`SMALL_PROBLEM_ROWS`)."""
+    return problem.n_rows <= SMALL_PROBLEM_ROWS
 
 
 def _solve_program(problem: Problem):
-    """The compiled solve for this problem's size (`SMALL_SOLVE_ROWS`)."""
-    return _solve_quick if problem.n_rows <= SMALL_SOLVE_ROWS else _solve_optimised
+    """The compiled solve for this problem's size."""
+    return _solve_quick if _small(problem) else _solve_optimised
+
+
+def _data_rows(problem: Problem, x):
+    """The problem's weighted data rows at x, by the program compiled for its size."""
+    return (_rows_quick if _small(problem) else _rows_optimised)(problem, x)
 
 
 @jax.jit
@@ -272,8 +284,12 @@ def _finish(problem: Problem, solution, x0: jax.Array, kept):
     return cov_unit, singular, np.asarray(x_final), np.asarray(rows)
 
 
-@partial(jax.jit, compiler_options=QUICK_COMPILE)
 def _sizes(problem: Problem, x0, x1):
+    """`_sizes_at`, by the program compiled for the problem's size."""
+    return (_sizes_quick if _small(problem) else _sizes_optimised)(problem, x0, x1)
+
+
+def _sizes_at(problem: Problem, x0, x1):
     """Per term, the configuration sizes (and pose orientation sizes) at x0 and at x1."""
     out = []
     for x in (x0, x1):
@@ -285,6 +301,10 @@ def _sizes(problem: Problem, x0, x1):
             ]
         )
     return out
+
+
+_sizes_optimised = jax.jit(_sizes_at)
+_sizes_quick = jax.jit(_sizes_at, compiler_options=QUICK_COMPILE)
 
 
 @dataclasses.dataclass(frozen=True)
