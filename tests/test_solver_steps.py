@@ -93,6 +93,10 @@ class _LinearProblem:
         assert prior is None
         return self
 
+    @property
+    def n_rows(self):
+        return self.jac.shape[0]
+
     def tree_flatten(self):
         return (self.jac, self.r0), None
 
