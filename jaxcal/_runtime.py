@@ -32,7 +32,8 @@ CACHE_MIN_COMPILE_SECONDS = 0.2
 # (the set-up projections, the structural analysis's W, report sizes, the solve of a
 # calibration of a few hundred rows): without LLVM's optimisation passes they compile in
 # about half the time, where their run time is milliseconds either way (measured in
-# docs/performance.md, "Cold calibrations"). The results agree to rounding.
+# docs/performance.md, "Fourth round"). Results agree to rounding (an iterative solve: to its
+# tolerance, tests/test_solver_steps.py).
 QUICK_COMPILE = {"xla_backend_optimization_level": 0}
 
 

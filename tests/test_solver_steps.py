@@ -79,6 +79,36 @@ def test_a_calibration_takes_its_steps_by_cholesky_and_reports_them(puma, pertur
     assert rms < 2e-5
 
 
+def test_small_problems_solve_by_the_quick_program_to_the_same_robot(puma, perturb):
+    """A calibration of at most `SMALL_PROBLEM_ROWS` rows is compiled without LLVM's
+    optimisation passes (compile time is what a one-shot calibration pays): its solve
+    reaches the optimised program's solution to the solver's tolerance (1e-9 m or rad; the
+    estimates' std is ~1e-6), and calibrate picks it by size."""
+    from jaxcal._calibrate import (
+        SMALL_PROBLEM_ROWS,
+        _solve_optimised,
+        _solve_program,
+        _solve_quick,
+    )
+
+    rng = np.random.default_rng(5)
+    real = perturb(puma, 6, scale=0.05)
+    data, _ = jaxcal.simulate_data(real, puma, "position", 40, rng, noise=jaxcal.Noise(1e-5))
+    problem = jaxcal.Problem(
+        puma.structure, (jaxcal.position_term(puma, data.joints, data.targets),)
+    )
+    assert problem.n_rows <= SMALL_PROBLEM_ROWS and _solve_program(problem) is _solve_quick
+    ident = jaxcal.structural_identifiability(puma, problem)
+    kept = tuple(int(i) for i in np.flatnonzero(ident.kept_mask))
+    x0 = problem.initial_vector(puma)
+    args = (problem.restrict(kept, x0), jaxcal.SolverOptions(), "lm", x0[jnp.asarray(kept)])
+    quick, optimised = _solve_quick(*args), _solve_optimised(*args)
+    assert int(quick.status) == int(optimised.status) == 1
+    np.testing.assert_allclose(np.asarray(quick.x), np.asarray(optimised.x), rtol=0, atol=1e-9)
+    big = jaxcal.position_term(puma, np.tile(data.joints, (6, 1)), np.tile(data.targets, (6, 1)))
+    assert _solve_program(jaxcal.Problem(puma.structure, (big,))) is _solve_optimised
+
+
 @jax.tree_util.register_pytree_node_class
 class _LinearProblem:
     """The linear model r(x) = J x + r0: what `_finish` and `_excitation` read of a problem."""
