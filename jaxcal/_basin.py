@@ -570,13 +570,10 @@ def robust_solve(
     return solution, x, dict(folded=folded, searched=searched_any, scale=s, **info)
 
 
+# Both run once or twice per planar calibration without a prior (the Monte Carlo trial traces
+# them inside its own program instead): compiled quick, the search 5.5 -> 3.8 s cold on 276
+# touches of three planes, for ~0.5 s more of searching (docs/performance.md).
 _flatness_jit = jax.jit(flatness, compiler_options=QUICK_COMPILE)
-# Both run once or twice per planar calibration without a prior (the Monte Carlo trial traces
-# them inside its own program instead): compiled quick, the search 5.5 -> 3.8 s cold on 276
-# touches of three planes, for ~0.5 s more of searching (docs/performance.md).
-# Both run once or twice per planar calibration without a prior (the Monte Carlo trial traces
-# them inside its own program instead): compiled quick, the search 5.5 -> 3.8 s cold on 276
-# touches of three planes, for ~0.5 s more of searching (docs/performance.md).
 _search_jit = jax.jit(search_and_regauge, static_argnames=("plan",), compiler_options=QUICK_COMPILE)
 
 
