@@ -619,6 +619,25 @@ def _polar_tool_floored(robot: Robot, identifiability: Identifiability) -> bool:
     return False
 
 
+def point_form_analysis(
+    robot: Robot, problem: Problem, identifiability: Identifiability, **analysis
+) -> Identifiability | None:
+    """The structural analysis `calibrate` uses in place of ``identifiability`` (the file
+    form's) when the file's polar tool form is floored (`_polar_tool_floored`) and every term
+    sees only the terminal point: the point form's (`with_point_tools`), or None when the
+    file form is kept. ``analysis``: `structural_identifiability`'s keywords."""
+    regular = with_point_tools(robot)
+    if (
+        regular is robot
+        or not all(t.method in POINT_KINDS for t in problem.terms)
+        or not _polar_tool_floored(robot, identifiability)
+    ):
+        return None
+    return structural_identifiability(
+        regular, Problem(regular.structure, problem.terms), **analysis
+    )
+
+
 def calibrate(
     robot: Robot,
     terms: Term | list[Term] | tuple[Term, ...],

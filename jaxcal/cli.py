@@ -126,8 +126,18 @@ def cmd_identifiable(args) -> int:
     context = _context(args, args.planes)
     template, _ = _analysis(robot, method, context, args, analyse=False)
     fixed = fixed_names(template.parameter_names, robot.parameter_names, args.free, args.fix)
-    _, result = _analysis(robot, method, context, args, fixed)
+    template, result = _analysis(robot, method, context, args, fixed)
     doc = result.to_json(args.method)
+    points = None
+    if not (args.free or args.fix or args.prefer):
+        from ._calibrate import point_form_analysis
+
+        points = point_form_analysis(
+            robot, template, result, n_configs=args.configs, seed=args.seed
+        )
+    if points is not None:
+        doc["tool_form"] = "point"
+        doc["point_form"] = points.to_json(args.method)
     scale_note = None
     if context.distances:
         plain = _analysis(robot, method, dataclasses.replace(context, distances={}), args, fixed)[1]
@@ -167,6 +177,13 @@ def cmd_identifiable(args) -> int:
     )
     if scale_note:
         print(scale_note)
+    if points is not None:
+        print(
+            "note: this polar tool form drops d and so cannot bring the point nearer the last "
+            "axis than its nominal |d|; calibrate identifies the tool as its point (x, y, z in "
+            f"frame n) and writes it back in this form. Point form: rank {points.rank}, "
+            f"non-identifiable {', '.join(points.non_identifiable) or '-'}"
+        )
     return 0
 
 

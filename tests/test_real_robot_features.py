@@ -571,3 +571,22 @@ def _set(robot, values):
     for name, value in values.items():
         params[robot.parameter_names.index(name)] = value
     return params
+
+
+def test_identifiable_says_when_calibrate_takes_the_tool_as_its_point(puma, tmp_path):
+    """`jaxcal identifiable` on a floored polar tool (d dropped) names the point form that
+    calibrate will use, with its analysis; a regular polar tool gets no such note."""
+    floored = puma.with_params(_set(puma, {"alpha7": 0.1, "d7": 0.013, "r7": 0.12}))
+    path = tmp_path / "floored.toml"
+    jaxcal.save_robot(floored, path)
+    code, out, _ = cli("identifiable", path, "--method", "position")
+    assert code == 0 and "d7" in out.split("non-identifiable")[1].splitlines()[0]
+    assert "calibrate identifies the tool as its point" in out
+    code, out, _ = cli("identifiable", path, "--method", "position", "--json")
+    doc = json.loads(out)
+    assert doc["tool_form"] == "point"
+    assert not {"x7", "y7", "z7"} & set(doc["point_form"]["non_identifiable"])
+    assert {"x7", "y7", "z7"} <= set(doc["point_form"]["identifiable"])
+    code, out, _ = cli("identifiable", jaxcal.bundled_robot_path("puma560"), "--method",
+                       "position", "--json")  # fmt: skip
+    assert code == 0 and "tool_form" not in json.loads(out)
