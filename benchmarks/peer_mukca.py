@@ -24,7 +24,6 @@ two socket means.
 
 from __future__ import annotations
 
-import argparse
 import glob
 import json
 import time
@@ -35,6 +34,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from real_data import PANDA_PRIOR, real_data_parser
 
 import jaxcal
 
@@ -158,10 +158,7 @@ def _jaxcal_points(robot, q):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--realdata", default=str(Path(__file__).resolve().parents[2] /
-                                                   "shared" / "realdata"))  # fmt: skip
-    parser.add_argument("--json", default=None)
+    parser = real_data_parser(__doc__.splitlines()[0])
     parser.add_argument("--robots", default="panda_1,panda_2")
     args = parser.parse_args(argv)
     jaxcal.configure_runtime(cache_dir=None)
@@ -170,7 +167,7 @@ def main(argv=None) -> int:
     robot = jaxcal.load_robot(folder / "panda_ball.toml")
     method = jaxcal.get_method("point")
     context = jaxcal.Context(distances={(0, 1): SOCKETS})
-    prior = jaxcal.PriorSpec(length=2e-3, angle=5e-3)
+    prior = PANDA_PRIOR  # the README setting
     out = {}
     for name in args.robots.split(","):
         sets = {}

@@ -142,11 +142,18 @@ def irb120(root: Path, prior, folds: int = 6) -> dict:
     }
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def real_data_parser(description: str) -> argparse.ArgumentParser:
+    """The options of the real-data scripts: --realdata (default ../shared/realdata beside the
+    checkout) and --json."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--realdata", default=str(Path(__file__).resolve().parents[2] /
                                                    "shared" / "realdata"))  # fmt: skip
     parser.add_argument("--json", default=None)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = real_data_parser(__doc__.splitlines()[0])
     parser.add_argument("--sets", default="panda_1,panda_2,irb120")
     args = parser.parse_args(argv)
     jaxcal.configure_runtime(cache_dir=None)
