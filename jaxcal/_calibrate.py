@@ -619,6 +619,12 @@ def _polar_tool_floored(robot: Robot, identifiability: Identifiability) -> bool:
     return False
 
 
+def _has_point_form(robot: Robot, regular: Robot, terms) -> bool:
+    """Whether the robot has a frame tool whose point form (``regular``, `with_point_tools`)
+    the terms could be identified in: every term sees only the terminal point."""
+    return regular is not robot and all(t.method in POINT_KINDS for t in terms)
+
+
 def point_form_analysis(
     robot: Robot, problem: Problem, identifiability: Identifiability, **analysis
 ) -> Identifiability | None:
@@ -627,10 +633,8 @@ def point_form_analysis(
     sees only the terminal point: the point form's (`with_point_tools`), or None when the
     file form is kept. ``analysis``: `structural_identifiability`'s keywords."""
     regular = with_point_tools(robot)
-    if (
-        regular is robot
-        or not all(t.method in POINT_KINDS for t in problem.terms)
-        or not _polar_tool_floored(robot, identifiability)
+    if not _has_point_form(robot, regular, problem.terms) or not _polar_tool_floored(
+        robot, identifiability
     ):
         return None
     return structural_identifiability(
@@ -716,8 +720,7 @@ def calibrate(
     names_tool = any(fnmatch.fnmatchcase(n, p) for n in tool_names for p in patterns)
     can_regularise = (
         regular_tools
-        and regular is not robot
-        and all(t.method in POINT_KINDS for t in terms)
+        and _has_point_form(robot, regular, terms)
         and identifiability is None
         and not names_tool
     )
