@@ -57,6 +57,12 @@ def fixed_names(
     given), and every name matched by ``fix``. Patterns that match nothing are an error (a
     typo would otherwise free or fix nothing silently)."""
     free_patterns, fix_patterns = split_patterns(free), split_patterns(fix)
+    for option, text, patterns in (("--free", free, free_patterns), ("--fix", fix, fix_patterns)):
+        if text is not None and not patterns:
+            # An empty --free would free everything: the opposite of what was meant.
+            raise ValueError(
+                f"{option} {text!r} names no pattern; give comma-separated patterns (theta*,d7)"
+            )
     for option, patterns, pool in (
         ("--free", free_patterns, names),
         ("--fix", fix_patterns, names),

@@ -175,8 +175,9 @@ def _until_enough(draw, rng, factor, what: str, count: int, attempts: int = 4):
             return np.asarray(exact), np.asarray(noisy), np.asarray(labels), tools
         factor *= 2
     raise ValueError(
-        f"{what} out of reach: not every one of the {count} {what}s could be reached within "
-        "the joint ranges by the real robot; give a "
+        f"{what} out of reach: not every one of the {count} "
+        + ("touches" if what == "plane" else "common points")
+        + " could be reached within the joint ranges by the real robot; give a "
         + ("plane the robot reaches" if what == "plane" else "robot whose workspace is wider")
     )
 

@@ -67,20 +67,35 @@ def _distances(specs) -> dict:
     return out
 
 
-def _context(args, n_generic_planes: int = 1):
+def _options_fit_methods(args, methods) -> None:
+    """The method-specific options name a method in use: one the data do not have would be
+    ignored, and the user would believe a plane, a known length or an anchor was applied."""
+    used = ", ".join(methods)
+    if getattr(args, "plane", None) and not any(_method(m).planar for m in methods):
+        raise UsageError(f"--plane is for the plane methods; {used} touches no plane")
+    if getattr(args, "distance", None) and "point" not in methods:
+        raise UsageError(f"--distance is for point data (--method point); {used} has no point ids")
+    if getattr(args, "anchor", None) and "distance" not in methods:
+        raise UsageError(f"--anchor is for the distance method; {used} has no anchor")
+
+
+def _context(args, n_generic_planes: int = 1, methods=None):
     from ._methods import Context
 
     anchor = None
     if getattr(args, "anchor", None):
         values = floats(args.anchor, "--anchor", (3, 4))
         anchor = tuple(values + [0.0] * (4 - len(values)))
-    return Context(
+    context = Context(
         planes=_planes(getattr(args, "plane", None)),
         n_generic_planes=n_generic_planes,
         distances=_distances(getattr(args, "distance", None)),
         anchor=anchor,
         anchor_known=anchor is not None,
     )
+    # Values are checked before the method: a malformed one is named as such.
+    _options_fit_methods(args, methods or (args.method,))
+    return context
 
 
 def _method(name: str):
@@ -264,7 +279,7 @@ def cmd_calibrate(args) -> int:
     prior = _prior(args)
     plausible = _plausibility(args)
     robot = load_robot(args.robot)
-    context = _context(args)
+    context = _context(args, methods=[args.method] + [e[0] for e in extras])
     sources = [(args.method, args.data, args.weight)] + extras
     terms = _load_terms(args, robot, sources, context)
     held = None

@@ -10,6 +10,7 @@ from props_support import assert_user_error, cli, fresh_dir
 def _option_cases(robot, data, plane_data, folder):
     out, truth = folder / "out.toml", folder / "t.csv"
     ident = ["identifiable", robot, "--method", "position"]
+    ident_plane = ["identifiable", robot, "--method", "plane-known"]
     cal = ["calibrate", robot, data, "--method", "position", "--out", out]
     sim = ["simulate", robot, "--method", "position", "--configs", 20, "--out", truth]
     sim += ["--truth", folder / "true.toml"]
@@ -22,14 +23,14 @@ def _option_cases(robot, data, plane_data, folder):
         (ident + ["--configs", 0], "--configs"),
         (ident + ["--configs", -3], "--configs"),
         (ident + ["--configs", "x"], "--configs"),
-        (ident + ["--plane=1,2"], "--plane"),
-        (ident + ["--plane=a,b,c"], "--plane"),
-        (ident + ["--plane=0,0,0"], "degenerate"),
-        (ident + ["--plane=0,0,0,1"], "normal"),
-        (ident + ["--plane=nan,0,1"], "--plane"),
-        (ident + ["--plane=1,inf,1"], "--plane"),
-        (ident + ["--plane=x:0.3,0.2,-1.5"], "--plane"),
-        (ident + ["--plane=0.3,0.2,-1.5", "--plane=0:0.3,0.2,-1.6"], "twice"),
+        (ident_plane + ["--plane=1,2"], "--plane"),
+        (ident_plane + ["--plane=a,b,c"], "--plane"),
+        (ident_plane + ["--plane=0,0,0"], "degenerate"),
+        (ident_plane + ["--plane=0,0,0,1"], "normal"),
+        (ident_plane + ["--plane=nan,0,1"], "--plane"),
+        (ident_plane + ["--plane=1,inf,1"], "--plane"),
+        (ident_plane + ["--plane=x:0.3,0.2,-1.5"], "--plane"),
+        (ident_plane + ["--plane=0.3,0.2,-1.5", "--plane=0:0.3,0.2,-1.6"], "twice"),
         (["identifiable", robot, "--method", "plane-known", "--plane=0,0,1,1000"], "reach"),
         (["identifiable", robot, "--method", "xx"], "xx"),
         (["identifiable", robot, "--method", "positon"], "positon"),
@@ -68,7 +69,15 @@ def _option_cases(robot, data, plane_data, folder):
         (sim + ["--noise=1,2,3"], "--noise"),
         (sim + ["--joint-noise", "-1"], "negative"),
         (sim + ["--method", "xx"], "xx"),
-        (sim + ["--plane=0,0,0"], "degenerate"),
+        (sim[:3] + ["plane-known"] + sim[4:] + ["--plane=0,0,0"], "degenerate"),
+        # Options of another method would be ignored: the user would think them applied.
+        (ident + ["--plane=0,0,1"], "touches no plane"),
+        (ident + ["--distance", "0,1,0.05"], "point data"),
+        (cal + ["--distance", "0,1,0.05"], "point data"),
+        (cal + ["--anchor", "0,0,0"], "distance method"),
+        (sim + ["--anchor", "0,0,0"], "distance method"),
+        (cal + ["--free", ""], "names no pattern"),
+        (cal + ["--fix", ","], "names no pattern"),
         (["simulate", robot, "--method", "position", "--configs", 5, "--out", out], "--truth"),
         (["paper-example", "--robot", folder / "nope.toml"], "nope.toml"),
         (["sweep"], "study"),
