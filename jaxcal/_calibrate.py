@@ -326,8 +326,9 @@ class CalibrationResult:
         sigma: the residual standard deviation (estimated) or the noise given.
         noise, noise_source: the measurement noise the weights used, and "given",
             "estimated" (with a prior) or "residuals" (no prior: sigma from the fit).
-        prior: identified name -> prior sigma; implausible: the parameters moved beyond their
-            plausibility bound (name, change, bound).
+        prior: identified name -> prior sigma of that base parameter (`base_prior`: its own
+            and those of the dropped parameters it absorbs); implausible: the parameters
+            moved beyond their plausibility bound (name, change, bound).
         solver: 'lm' or 'gn'.
         strategy: the solve used, 'robust' or 'plain' (`_basin`); search: what the robust
             solve did (whether it searched, attempts, scale of the re-gauge), or None.
@@ -811,6 +812,26 @@ def _searched_in_vain(result: CalibrationResult) -> bool:
     )
 
 
+def base_prior(identifiability, sigmas: dict[str, float]) -> dict[str, float]:
+    """The prior sigma of each identified (base) parameter that has one: its own and those
+    of the dropped parameters it absorbs. With the dropped ones held at nominal, a base
+    parameter estimates its own value plus sum_d beta_d (x_d - nominal_d) (the regrouping,
+    eq. 5), so its deviation from nominal has variance sigma^2 + sum_d beta_d^2 sigma_d^2.
+    The parameter's own sigma alone would call a real robot implausible for a deviation of a
+    dropped parameter (a 6 mm d6 of a probe on the last axis reads as a 27 mrad theta5).
+    Correlations between base parameters sharing a dropped one are left out (diagonal)."""
+    out = {}
+    for name in identifiability.identifiable:
+        if name not in sigmas:
+            continue
+        absorbed = identifiability.regrouping.get(name, {})
+        variance = sigmas[name] ** 2 + sum(
+            (coef * sigmas[dropped]) ** 2 for dropped, coef in absorbed.items() if dropped in sigmas
+        )
+        out[name] = math.sqrt(variance)
+    return out
+
+
 def _calibrate_robot(
     robot: Robot, terms, *, solver, options, prefer, identifiability, seed, loss,
     allow_weak_data, free, fix, prior, noise, plausible, strategy="robust", synthetic=None,
@@ -847,7 +868,7 @@ def _calibrate_robot(
         prior = PriorSpec.from_table(prior)
     spec = spec.merged(prior)
     sigmas = spec.sigmas(robot.structure)
-    prior_kept = {n: sigmas[n] for n in kept_names if n in sigmas}
+    prior_kept = base_prior(identifiability, sigmas)
 
     m, b = problem.n_data_rows, len(kept)
     dof = m - b - problem.dof_used

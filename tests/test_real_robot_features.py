@@ -224,10 +224,16 @@ def test_map_estimate_of_a_linear_case_equals_its_closed_form(cartesian):
     )
     assert result.status == "converged"
     names = list(result.identifiability.identifiable)
+    dropped = list(result.identifiability.non_identifiable)
     a, base = _design_matrix(cartesian, q, names)
     x0 = np.array([cartesian.param(n) for n in names])
-    # min |A (x - x0) + base - y|^2 / noise^2 + |x - x0|^2 / sigma^2, in closed form.
-    lhs = a.T @ a / noise**2 + np.eye(len(names)) / sigma**2
+    # A base parameter stands for itself plus beta x each dropped length (A_d = A beta), so
+    # its prior variance is sigma^2 (1 + sum_d beta_d^2).
+    beta = np.linalg.lstsq(a, _design_matrix(cartesian, q, dropped)[0], rcond=None)[0]
+    prior_variance = sigma**2 * (1.0 + np.sum(beta**2, axis=1))
+    assert np.max(prior_variance) > 1.5 * sigma**2  # some base parameter absorbs another
+    # min |A (x - x0) + base - y|^2 / noise^2 + sum_j (x - x0)_j^2 / prior_variance_j.
+    lhs = a.T @ a / noise**2 + np.diag(1.0 / prior_variance)
     rhs = a.T @ (measured.reshape(-1) - base) / noise**2
     expected = x0 + np.linalg.solve(lhs, rhs)
     estimate = np.array([result.robot.param(n) for n in names])
@@ -235,31 +241,42 @@ def test_map_estimate_of_a_linear_case_equals_its_closed_form(cartesian):
     posterior = np.sqrt(np.diagonal(np.linalg.inv(lhs)))
     np.testing.assert_allclose([result.std[n] for n in names], posterior, rtol=1e-8)
     report = result.report("position")
-    for n, s in zip(names, posterior, strict=True):
+    for n, s, v in zip(names, posterior, prior_variance, strict=True):
         entry = report["identified"][n]
-        assert entry["prior_std"] == sigma
-        assert entry["data_share"] == pytest.approx(1 - (s / sigma) ** 2, rel=1e-8)
+        assert entry["prior_std"] == pytest.approx(np.sqrt(v), rel=1e-6)
+        assert entry["data_share"] == pytest.approx(1 - s**2 / v, rel=1e-6)
 
 
 def test_posterior_std_matches_the_monte_carlo_spread(cartesian):
     """The spread of MAP estimates over noise draws, the truth drawn from the prior too, is
-    the reported posterior standard deviation. The truth deviates in the identifiable
-    (base) lengths only, so the prior on each base parameter is the one the truth follows."""
-    sigma, noise, draws = 1e-3, 5e-4, 150
+    the reported posterior standard deviation. Every free length of the truth deviates,
+    dropped ones included, so a base parameter's error is against what it stands for: its
+    own value plus beta x each dropped length's deviation (A_d = A beta, from the NumPy
+    oracle), whose prior is sigma^2 (1 + sum beta^2), not sigma^2."""
+    # Noise above the prior and few rows: the prior matters (with the own sigma alone, the
+    # spread is 1.26-1.61 x the reported std here).
+    sigma, noise, draws = 1e-3, 3e-3, 150
     rng = np.random.default_rng(7)
-    q = rng.uniform(0.0, 0.5, (6, 3))  # few rows: the prior matters
+    q = rng.uniform(0.0, 0.5, (6, 3))
     measured = np.asarray(jaxcal.terminal_point(cartesian, q))
     probe = jaxcal.calibrate(
         cartesian, jaxcal.position_term(cartesian, q, measured), free=LENGTHS, noise=noise,
         prior=jaxcal.PriorSpec(length=sigma),
     )  # fmt: skip
     names = list(probe.identifiability.identifiable)
-    index = [cartesian.parameter_names.index(n) for n in names]
+    dropped = list(probe.identifiability.non_identifiable)
+    a, _ = _design_matrix(cartesian, q, names)
+    beta = np.linalg.lstsq(a, _design_matrix(cartesian, q, dropped)[0], rcond=None)[0]
+    assert np.max(np.abs(beta)) > 0.5  # the case tests the absorbed deviations
+    moved = names + dropped
+    index = [cartesian.parameter_names.index(n) for n in moved]
     errors, stds = [], None
     for _ in range(draws):
         values = np.asarray(cartesian.params).copy()
-        values[index] += sigma * rng.normal(size=len(index))
+        deviation = sigma * rng.normal(size=len(index))
+        values[index] += deviation
         truth = cartesian.with_params(values)
+        target = np.array([truth.param(n) for n in names]) + beta @ deviation[len(names) :]
         measured = np.asarray(jaxcal.terminal_point(truth, q)) + noise * rng.normal(size=(6, 3))
         result = jaxcal.calibrate(
             cartesian,
@@ -270,14 +287,15 @@ def test_posterior_std_matches_the_monte_carlo_spread(cartesian):
             identifiability=probe.identifiability,
             plausible=jaxcal.Plausibility(enabled=False),
         )
-        errors.append([result.robot.param(n) - truth.param(n) for n in names])
+        errors.append(np.array([result.robot.param(n) for n in names]) - target)
         stds = np.array([result.std[n] for n in names])
     spread = np.std(np.array(errors), axis=0)
     # With 150 draws the sample std is within ~12% of the truth (2 sigma of its own spread).
     ratio = spread / stds
     assert np.all((ratio > 0.75) & (ratio < 1.3)), ratio
     # The prior mattered: the posterior is well inside it.
-    assert np.all(stds < 0.9 * sigma)
+    prior_std = np.sqrt(sigma**2 * (1.0 + np.sum(beta**2, axis=1)))
+    assert np.all(stds < 0.9 * prior_std)
 
 
 # --- plausibility ----------------------------------------------------------------------------
