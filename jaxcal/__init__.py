@@ -69,6 +69,7 @@ from ._robot_io import save_robot as save_robot
 from ._runtime import configure_runtime as configure_runtime
 from ._simulate import ErrorScale as ErrorScale
 from ._simulate import Noise as Noise
+from ._simulate import patch_touches as patch_touches
 from ._simulate import perturb as perturb
 from ._simulate import simulate_data as simulate_data
 from ._solvers import Solution as Solution

@@ -136,10 +136,16 @@ def _within_ranges(robot: Robot, joints: np.ndarray) -> np.ndarray:
     return np.all((joints >= low) & (joints <= high), axis=1)
 
 
-def _draw_until_found(robot: Robot, n: int, project, rng, max_rounds: int):
+def _draw_until_found(robot: Robot, n: int, project, rng, max_rounds: int, starts=None):
     """Random starts pulled onto a constraint by ``project(idx, start) -> (q, converged)``,
     redrawn for the configurations still missing, for at most ``max_rounds`` rounds; keeps
-    only converged readings inside the joint ranges. Returns (readings, found mask)."""
+    only converged readings inside the joint ranges. ``starts(count, rng)`` draws the
+    starting readings (default: uniform over the ranges). Returns (readings, found mask)."""
+    if starts is None:
+
+        def starts(count, rng):
+            return random_joints(robot, count, rng, margin=0.02)
+
     found = np.zeros((n, robot.n_joints))
     done = np.zeros(n, dtype=bool)
     # One batch size for every round (the missing ones repeated to fill it): one compiled
@@ -150,7 +156,7 @@ def _draw_until_found(robot: Robot, n: int, project, rng, max_rounds: int):
         if todo.size == 0:
             break
         idx = np.resize(todo, size)
-        q, converged = project(idx, random_joints(robot, idx.size, rng, margin=0.02))
+        q, converged = project(idx, np.asarray(starts(idx.size, rng), dtype=np.float64))
         good = converged & _within_ranges(robot, q) & np.all(np.isfinite(q), axis=1)
         for k in np.flatnonzero(good):
             i = idx[k]
@@ -170,12 +176,16 @@ def joints_on_planes(
     max_rounds: int = 20,
     shifts=None,
     tools=None,
+    starts=None,
 ) -> np.ndarray:
     """``n`` joint readings whose terminal point lies on its plane (n . P = d, to ``tol`` m).
 
     ``normals`` (n_planes, 3) and ``offsets`` (n_planes,); ``plane_index`` (n,) says which
-    plane each configuration touches (default: plane 0). Raises ValueError when the plane is
-    out of reach.
+    plane each configuration touches (default: plane 0). ``starts(count, rng)``: starting
+    readings, (count, n_joints), each pulled to the nearest reading on its plane (default:
+    uniform over the joint ranges; readings near a working pose give touches of one patch of
+    a table with the probe held as in that pose). Raises ValueError when the plane is out of
+    reach.
     """
     normals = np.atleast_2d(np.asarray(normals, dtype=np.float64))
     offsets = np.atleast_1d(np.asarray(offsets, dtype=np.float64))
@@ -195,7 +205,7 @@ def joints_on_planes(
         )
         return np.asarray(q), np.abs(np.asarray(gap)) <= tol
 
-    found, done = _draw_until_found(robot, n, project, rng, max_rounds)
+    found, done = _draw_until_found(robot, n, project, rng, max_rounds, starts)
     if not done.all():
         raise ValueError(
             f"plane out of reach: only {int(done.sum())} of {n} configurations could put the "

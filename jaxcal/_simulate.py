@@ -158,6 +158,75 @@ def simulate_data(
     return Dataset(method, readings, targets, ids, tool_rows), used_planes
 
 
+def patch_touches(
+    real: Robot,
+    plane,
+    centre,
+    radius: float,
+    n: int,
+    rng: np.random.Generator,
+    noise: Noise = Noise(),
+    max_tilt: float = math.radians(35.0),
+    pool_size: int = 4096,
+) -> np.ndarray:
+    """``n`` joint readings of ``real`` touching ``plane`` as a probe touches a table: each
+    touch within ``radius`` m of ``centre`` (a point of the plane, world frame) and the tool's
+    z axis within ``max_tilt`` rad of the plane's normal. Touches spread over the whole
+    reachable plane with the wrist at any angle pin the geometry far better than a real
+    experiment does; a Monte Carlo study of one should sample like this.
+
+    The probe's error moves each touch ``noise.sensor`` off the plane along its normal, and
+    the readings carry ``noise.joints``. Raises ValueError when no touch of the plane lands in
+    the patch with the probe so held.
+    """
+    from ._kinematics import tool_frame
+    from ._sampling import joints_on_planes
+
+    if int(n) < 1:
+        raise ValueError(f"patch_touches: n = {n}; give at least one touch")
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"patch_touches: radius {radius} m must be positive")
+    if not 0 < max_tilt <= math.pi / 2:
+        raise ValueError(f"patch_touches: max_tilt {max_tilt} rad must be in (0, pi/2]")
+    plane = Plane.coerce(plane)
+    normal, centre = np.asarray(plane.normal, dtype=np.float64), np.asarray(centre, float)
+    if centre.shape != (3,) or not np.all(np.isfinite(centre)):
+        raise ValueError(f"patch_touches: centre {centre.tolist()} must be a finite x, y, z")
+
+    def in_patch(joints):
+        rotation, point = (np.asarray(a) for a in tool_frame(real, joints))
+        along = np.abs(rotation[:, :, 2] @ normal)
+        on_plane = point - np.outer(point @ normal - plane.offset, normal)
+        near = np.linalg.norm(on_plane - centre, axis=1) < radius
+        return near & (along > math.cos(max_tilt))
+
+    normals, offsets = normal[None], np.array([plane.offset])
+    broad = joints_on_planes(real, normals, offsets, pool_size, rng)
+    pool = broad[in_patch(broad)]
+    if pool.shape[0] == 0:
+        raise ValueError(
+            f"no touch of the plane lands within {radius} m of {centre.tolist()} with the tool "
+            f"within {math.degrees(max_tilt):.0f} deg of its normal; give a patch the robot "
+            "reaches so"
+        )
+
+    def near_pool(count, rng):
+        # Starts near touches already in the patch: most of their projections stay in it.
+        picks = pool[rng.integers(pool.shape[0], size=count)]
+        return picks + rng.normal(0.0, 0.15, picks.shape)
+
+    found = np.zeros((0, real.n_joints))
+    for _ in range(50):
+        shifts = noise.sensor * rng.normal(size=n)
+        joints = joints_on_planes(real, normals, offsets, n, rng, shifts=shifts, starts=near_pool)
+        found = np.concatenate([found, joints[in_patch(joints)]])
+        if found.shape[0] >= n:
+            break
+    else:
+        raise ValueError(f"too few touches land in the patch around {centre.tolist()}")
+    return found[:n] + noise.joints * rng.normal(size=(n, real.n_joints))
+
+
 def _per_row(robot: Robot, tools):
     """Per-row tool indices only where the robot has several tools."""
     return tools if robot.structure.n_tools > 1 else None

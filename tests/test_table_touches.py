@@ -1,0 +1,120 @@
+"""Plane touches taken as a probe takes them (`jaxcal.patch_touches`), and the planar
+calibration of such touches with and without a prior (issue 10's plane-touch experiment).
+
+Independent truth: a plain NumPy DGM for where the touches are, and the real robot that made
+the touches for what a calibration found."""
+
+from pathlib import Path
+
+import numpy as np
+import numpy_oracle
+import pytest
+
+import jaxcal
+from jaxcal._calibrate import base_prior
+from jaxcal._identifiability import Identifiability
+
+MOTOMAN = Path(__file__).resolve().parents[1] / "benchmarks" / "motoman_like.toml"
+
+
+def test_patch_touches_lie_in_their_patch_with_the_tool_along_the_normal():
+    """The real robot's touches (NumPy DGM) lie on the plane (exactly without noise, at the
+    probe's noise with it), within the patch radius, the tool axis within the tilt bound."""
+    puma = jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
+    plane = jaxcal.Plane((0.0, 0.0, 1.0), -0.2)
+    centre, radius, tilt = np.array([0.45, 0.1, -0.2]), 0.15, np.radians(30.0)
+    rng = np.random.default_rng(3)
+    joints = jaxcal.patch_touches(puma, plane, centre, radius, 40, rng, max_tilt=tilt)
+    frames = numpy_oracle.dgm(puma.as_dict(), puma.structure.joint_types, joints)
+    points, axes = frames[:, :3, 3], frames[:, :3, 2]
+    np.testing.assert_allclose(points[:, 2], -0.2, atol=1e-9)
+    assert np.all(np.linalg.norm(points - centre, axis=1) < radius)
+    assert np.all(np.abs(axes[:, 2]) > np.cos(tilt))
+    low, high = puma.joint_bounds()
+    assert np.all((joints >= low) & (joints <= high))
+    noisy = jaxcal.patch_touches(
+        puma, plane, centre, radius, 400, rng, jaxcal.Noise(sensor=1e-3), max_tilt=tilt
+    )
+    heights = numpy_oracle.dgm(puma.as_dict(), puma.structure.joint_types, noisy)[:, 2, 3]
+    # 400 draws: the sample std of N(0, 1 mm) is within 10% of it with ~95% probability.
+    assert abs(np.std(heights + 0.2) / 1e-3 - 1.0) < 0.1
+    with pytest.raises(ValueError, match="no touch of the plane"):
+        jaxcal.patch_touches(puma, plane, np.array([5.0, 0.0, -0.2]), 0.1, 10, rng)
+    for bad, match in (
+        (dict(n=0), "at least one"),
+        (dict(radius=-0.1), "radius"),
+        (dict(max_tilt=2.0), "max_tilt"),
+        (dict(centre=(0.4, 0.1)), "centre"),
+    ):
+        args = dict(centre=centre, radius=radius, n=10, max_tilt=tilt) | bad
+        with pytest.raises(ValueError, match=match):
+            jaxcal.patch_touches(puma, plane, rng=rng, **args)
+
+
+def test_base_prior_adds_the_dropped_parameters_it_absorbs():
+    """sigma_b^2 + sum beta^2 sigma_d^2 (eq. 5), written out by hand for two base
+    parameters; a base parameter without a prior of its own stays without one."""
+    ident = Identifiability(
+        parameters=("a", "b", "c", "d"),
+        identifiable=("a", "b", "c"),
+        non_identifiable=("d",),
+        no_effect=(),
+        rank=3,
+        regrouping={"a": {"d": 0.5}, "b": {}, "c": {"d": 2.0}},
+        condition_number=1.0,
+        sines={},
+        rank_tol=1e-8,
+        null_tol=1e-10,
+        order=("a", "b", "c", "d"),
+    )
+    out = base_prior(ident, {"a": 0.002, "b": 0.003, "d": 0.004})
+    assert out == pytest.approx({"a": np.hypot(0.002, 0.5 * 0.004), "b": 0.003})
+
+
+@pytest.fixture(scope="module")
+def table_touches():
+    """A Motoman-like arm's real robot (2 mm / 2 mrad off nominal) touching three tables at
+    different heights, 60 touches each in a patch of radius 0.28 m, the probe within 35 deg
+    of vertical, 0.3 mm off the table and 2e-5 rad encoder noise."""
+    nominal = jaxcal.load_robot(MOTOMAN)
+    rng = np.random.default_rng(11)
+    real = jaxcal.perturb(nominal, jaxcal.ErrorScale(2e-3, 2e-3, 0.0), rng)
+    noise = jaxcal.Noise(sensor=3e-4, joints=2e-5)
+    centres = ((0.95, 0.0, 0.30), (0.0, 0.85, 0.50), (0.10, -0.85, 0.10))
+    joints, ids = [], []
+    for k, centre in enumerate(centres, start=1):
+        table = jaxcal.Plane((0.0, 0.0, 1.0), centre[2])
+        joints.append(jaxcal.patch_touches(real, table, centre, 0.28, 60, rng, noise))
+        ids.append(np.full(60, k))
+    data = jaxcal.Dataset(
+        "plane-unknown", np.concatenate(joints), np.zeros((180, 0)), np.concatenate(ids)
+    )
+    method = jaxcal.get_method("plane-unknown")
+    return nominal, real, method.build_term(nominal, data, jaxcal.Context())
+
+
+def _lengths(robot):
+    return {n: float(robot.param(n)) for n in robot.parameter_names if n[0] in "drxyz"}
+
+
+def test_table_touches_with_a_prior_find_the_real_lengths_and_without_one_are_flagged(
+    table_touches,
+):
+    """With a prior the calibration converges and every identified length lands within
+    2.5 mm of the real robot's (the real robot is up to 3 mm off nominal here; nominal is
+    the start), no length collapses; without a prior these touches admit a collapsed robot,
+    which must not end `converged` with it."""
+    nominal, real, term = table_touches
+    prior = jaxcal.PriorSpec(length=2e-3, angle=2e-3)
+    result = jaxcal.calibrate(nominal, term, prior=prior)
+    assert result.status == "converged", result.message
+    after, truth = _lengths(result.robot), _lengths(real)
+    identified = set(result.identifiability.identifiable)
+    for name in after:
+        assert abs(after[name] - truth[name]) < (2.5e-3 if name in identified else 0.01), name
+    free = jaxcal.calibrate(nominal, term)
+    if free.status == "converged":
+        after = _lengths(free.robot)
+        assert all(abs(after[n] - truth[n]) < 0.01 for n in after), free.message
+    else:
+        assert free.status == "implausible", free.message
