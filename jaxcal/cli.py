@@ -453,6 +453,59 @@ def cmd_validate(args) -> int:
 # ----------------------------------------------------------------------------- simulate
 
 
+def _patches(specs, planes: dict) -> dict:
+    """``--patch ID:x,y,z,radius[,tilt]`` values: plane id -> (centre, radius, tilt rad), one
+    for every plane given with --plane."""
+    out = {}
+    for spec in specs or []:
+        plane_id, sep, rest = spec.partition(":")
+        if not sep or not plane_id.strip().lstrip("-").isdigit():
+            raise UsageError(f"--patch {spec!r}: give ID:x,y,z,radius[,tilt] (ID a plane id)")
+        values = floats(rest, "--patch", (4, 5))
+        plane_id = int(plane_id)
+        if plane_id not in planes:
+            raise UsageError(f"--patch {spec!r}: no plane {plane_id} given with --plane")
+        if plane_id in out:
+            raise UsageError(f"--patch gives plane {plane_id} twice")
+        radius, tilt = values[3], values[4] if len(values) == 5 else 35.0
+        if not (math.isfinite(radius) and radius > 0):
+            raise UsageError(f"--patch {spec!r}: the radius must be positive (metres)")
+        if not 0 < tilt <= 90:
+            raise UsageError(f"--patch {spec!r}: the tilt must be in (0, 90] degrees")
+        out[plane_id] = (values[:3], radius, math.radians(tilt))
+    missing = sorted(set(planes) - set(out))
+    if out and missing:
+        raise UsageError(f"--patch: give a patch for every plane (missing plane {missing[0]})")
+    return out
+
+
+def _patch_data(real, method: str, planes: dict, patches: dict, n: int, rng, noise, tools):
+    """Plane touches of each patch (`patch_touches`), the configurations spread evenly over
+    the planes."""
+    from ._data import Dataset
+    from ._simulate import patch_touches
+
+    if tools is not None and len(tools) > 1:
+        raise UsageError("--patch takes the first tool only; give --tools NAME")
+    tool = tools[0] if tools else None
+    if tool not in (None, 0):
+        raise UsageError("--patch measures with the first tool; reorder the [[tool]] tables")
+    ids = sorted(planes)
+    counts = [n // len(ids) + (k < n % len(ids)) for k in range(len(ids))]
+    joints, labels = [], []
+    for plane_id, count in zip(ids, counts, strict=True):
+        if count == 0:
+            continue
+        centre, radius, tilt = patches[plane_id]
+        joints.append(
+            patch_touches(real, planes[plane_id], centre, radius, count, rng, noise, tilt)
+        )
+        labels.append(np.full(count, plane_id))
+    order = rng.permutation(n)
+    joints, labels = np.concatenate(joints)[order], np.concatenate(labels)[order]
+    return Dataset(method, joints, np.zeros((n, 0)), labels, None)
+
+
 def cmd_simulate(args) -> int:
     from ._data import save_data
     from ._robot_io import load_robot, save_robot
@@ -488,20 +541,31 @@ def cmd_simulate(args) -> int:
     elif robot.structure.n_tools > 1:
         tools = list(range(robot.structure.n_tools))
     context = _context(args)
+    if args.patch and not method.planar:
+        raise UsageError(f"--patch is for the plane methods; {args.method} touches no plane")
+    if args.patch and not context.planes:
+        raise UsageError("--patch needs the planes it lies on: give --plane ID:... for each")
+    patches = _patches(args.patch, context.planes)
     rng = np.random.default_rng(args.seed)
     real = perturb(robot, ErrorScale(length, angle, gain), rng)
-    dataset, planes = simulate_data(
-        real,
-        robot,
-        method.name,
-        args.configs,
-        rng,
-        noise,
-        context.planes,
-        group_size=args.group_size,
-        tools=tools,
-        anchor=context.anchor,
-    )
+    if patches:
+        dataset = _patch_data(
+            real, method.name, context.planes, patches, args.configs, rng, noise, tools
+        )
+        planes = context.planes
+    else:
+        dataset, planes = simulate_data(
+            real,
+            robot,
+            method.name,
+            args.configs,
+            rng,
+            noise,
+            context.planes,
+            group_size=args.group_size,
+            tools=tools,
+            anchor=context.anchor,
+        )
     lines = [
         f"jaxcal simulate: method {args.method}, {dataset.n_configs} rows, seed {args.seed}",
         f"error scale {length} m, {angle} rad, {gain}; noise sensor {noise.sensor}, "
@@ -509,6 +573,12 @@ def cmd_simulate(args) -> int:
     ]
     for p, plane in sorted(planes.items()):
         lines.append(f"plane {p}: {plane.describe()}")
+        if p in patches:
+            centre, radius, tilt = patches[p]
+            lines.append(
+                f"  touched within {radius} m of {centre}, the tool within "
+                f"{math.degrees(tilt):.0f} deg of the normal"
+            )
     save_data(
         args.out,
         robot,
@@ -690,6 +760,14 @@ def make_parser() -> Parser:
     )
     p.add_argument("--tools", help="tools to measure with (names; default all)")
     _plane_option(p)
+    p.add_argument(
+        "--patch",
+        action="append",
+        metavar="ID:x,y,z,radius[,tilt]",
+        help="plane methods: touches of plane ID land within radius m of x,y,z (on the plane), "
+        "the tool within tilt deg (default 35) of the plane's normal, as a probe touches a "
+        "table; give one for every plane",
+    )
     p.add_argument("--anchor", metavar="x,y,z[,offset]", help="distance method: the anchor")
     p.add_argument("--force", action="store_true", help="replace existing output files")
     p.set_defaults(run=cmd_simulate)

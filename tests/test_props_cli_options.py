@@ -14,6 +14,7 @@ def _option_cases(robot, data, plane_data, folder):
     cal = ["calibrate", robot, data, "--method", "position", "--out", out]
     sim = ["simulate", robot, "--method", "position", "--configs", 20, "--out", truth]
     sim += ["--truth", folder / "true.toml"]
+    sim_plane = sim[:3] + ["plane-known"] + sim[4:]
     return [
         ([], "no command"),
         (["bogus"], "bogus"),
@@ -69,7 +70,13 @@ def _option_cases(robot, data, plane_data, folder):
         (sim + ["--noise=1,2,3"], "--noise"),
         (sim + ["--joint-noise", "-1"], "negative"),
         (sim + ["--method", "xx"], "xx"),
-        (sim[:3] + ["plane-known"] + sim[4:] + ["--plane=0,0,0"], "degenerate"),
+        (sim_plane + ["--plane=0,0,0"], "degenerate"),
+        (sim + ["--patch=0:0,0,0,0.1"], "plane methods"),
+        (sim_plane + ["--patch=0:0,0,0,0.1"], "--plane"),
+        (sim_plane + ["--plane=0,0,1,0.1", "--patch=1:0,0,0.1,0.1"], "no plane 1"),
+        (sim_plane + ["--plane=0,0,1,0.1", "--patch=0:0,0,0.1,-1"], "radius"),
+        (sim_plane + ["--plane=0,0,1,0.1", "--patch=0:0,0,0.1,0.1,120"], "tilt"),
+        (sim_plane + ["--plane=0,0,1,0.1", "--patch=0:0,0,0.1"], "--patch"),
         # Options of another method would be ignored: the user would think them applied.
         (ident + ["--plane=0,0,1"], "touches no plane"),
         (ident + ["--distance", "0,1,0.05"], "point data"),

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import numpy_oracle
 import pytest
+from props_support import cli
 
 import jaxcal
 from jaxcal._calibrate import base_prior
@@ -49,6 +50,31 @@ def test_patch_touches_lie_in_their_patch_with_the_tool_along_the_normal():
         args = dict(centre=centre, radius=radius, n=10, max_tilt=tilt) | bad
         with pytest.raises(ValueError, match=match):
             jaxcal.patch_touches(puma, plane, rng=rng, **args)
+
+
+def test_simulate_patch_writes_touches_of_the_patch(tmp_path):
+    """`jaxcal simulate --patch`: every touch of the real robot it writes (NumPy DGM of the
+    truth file) lies on its plane, in its patch, the tool within the tilt of the normal."""
+    out, truth = tmp_path / "touches.csv", tmp_path / "truth.toml"
+    code, _, err = cli(
+        "simulate", jaxcal.bundled_robot_path("puma560"), "--method", "plane-unknown",
+        "--configs", 30, "--out", out, "--truth", truth, "--seed", 5,
+        "--plane=1:0,0,1,-0.2", "--plane=2:1,0,0,0.5",
+        "--patch=1:0.45,0.1,-0.2,0.15", "--patch=2:0.5,0.0,0.1,0.2,40",
+    )  # fmt: skip
+    assert code == 0, err
+    real = jaxcal.load_robot(truth)
+    data = jaxcal.load_data(out, real, "plane-unknown")
+    frames = numpy_oracle.dgm(real.as_dict(), real.structure.joint_types, data.joints)
+    points, axes = frames[:, :3, 3], frames[:, :3, 2]
+    first, second = data.ids == 1, data.ids == 2
+    assert first.sum() == second.sum() == 15
+    np.testing.assert_allclose(points[first, 2], -0.2, atol=1e-9)
+    np.testing.assert_allclose(points[second, 0], 0.5, atol=1e-9)
+    assert np.all(np.linalg.norm(points[first] - [0.45, 0.1, -0.2], axis=1) < 0.15)
+    assert np.all(np.linalg.norm(points[second] - [0.5, 0.0, 0.1], axis=1) < 0.2)
+    assert np.all(np.abs(axes[first, 2]) > np.cos(np.radians(35.0)))
+    assert np.all(np.abs(axes[second, 0]) > np.cos(np.radians(40.0)))
 
 
 def test_base_prior_adds_the_dropped_parameters_it_absorbs():
