@@ -4,14 +4,14 @@
 
 The measured Motoman of issue 10 is not among the shared data; this is its experiment, built
 as close as simulation gets. The arm (benchmarks/motoman_like.toml) touches three horizontal
-tables at different heights, every touch within 0.28 m of the centre of a patch of its table, with
-the probe within 35 degrees of vertical (not touches spread over the whole reachable plane with
+tables at different heights, every touch within 0.28 m of the centre of a patch of its
+table, with the probe within 35 degrees of vertical (not touches spread over the whole reachable plane with
 the wrist at any angle, which pin the geometry much better). There are 276 touches in all. The
 real robot is the nominal one moved by 2 mm / 2 mrad per parameter; each touch lands 0.3 mm
 (one sigma) off its table, and the encoders read with 2e-5 rad noise.
 
-Each trial writes the data file and runs `jaxcal calibrate --method plane-unknown --holdout
-0.25` in a fresh process with an empty compilation cache (so the time includes compiling),
+Each trial writes the data file and the real robot with `jaxcal simulate --patch` and runs
+`jaxcal calibrate --method plane-unknown --holdout 0.25` in a fresh process with an empty compilation cache (so the time includes compiling),
 three ways: with a prior (`--prior length=0.002,angle=0.002`), with the touch noise known
 (`--noise 3e-4`), and with neither. The residuals on the fitted touches reward a collapsed
 robot, so each calibration is judged by what it was not fitted to:
@@ -45,10 +45,9 @@ ROBOT = HERE / "motoman_like.toml"
 TABLES = ((0.95, 0.0, 0.30), (0.0, 0.85, 0.50), (0.10, -0.85, 0.10))
 PATCH_RADIUS = 0.28
 TOUCHES_PER_TABLE = 92
-ERRORS = jaxcal.ErrorScale(length=2e-3, angle=2e-3, gain=0.0)
+ERROR_SCALE = 2e-3  # m and rad, one sigma per parameter of the real robot
 TOUCH_NOISE = 3e-4  # m, one sigma off the table
-NOISE = jaxcal.Noise(sensor=TOUCH_NOISE, joints=2e-5)  # 2e-5 rad encoder noise
-PROBE_TILT = np.radians(35.0)  # the probe within this of vertical
+JOINT_NOISE = 2e-5  # rad
 VARIANTS = {
     "prior": ["--prior", "length=0.002,angle=0.002"],
     "noise": ["--noise", str(TOUCH_NOISE)],
@@ -58,27 +57,24 @@ COLLAPSED = 0.01  # m: a length this far from the real robot is not a calibratio
 LENGTH = re.compile(r"^[drxyz]\d+(\.|$)")  # d2, r4, z7, x7.probe: the robot's lengths
 
 
-def write_data(path: Path, nominal, real, rng) -> None:
-    joints, planes = [], []
-    for k, centre in enumerate(TABLES, start=1):
-        table = jaxcal.Plane((0.0, 0.0, 1.0), centre[2])
-        joints.append(
-            jaxcal.patch_touches(
-                real, table, centre, PATCH_RADIUS, TOUCHES_PER_TABLE, rng, NOISE, PROBE_TILT
-            )
-        )
-        planes.append(np.full(TOUCHES_PER_TABLE, k))
-    joints, planes = np.concatenate(joints), np.concatenate(planes)
-    order = rng.permutation(len(planes))
-    jaxcal.save_data(
-        path,
-        nominal,
-        "plane-unknown",
-        joints[order],
-        None,
-        planes[order],
-        comment="benchmarks/table_touches.py: three table patches, probe near vertical",
-    )
+def _jaxcal() -> str:
+    return str(Path(sys.executable).parent / "jaxcal")
+
+
+def write_data(folder: Path, trial: int, seed: int) -> tuple[Path, Path]:
+    """The trial's touches and real robot, by `jaxcal simulate --patch` (one per table)."""
+    data, truth = folder / f"touches{trial}.csv", folder / f"truth{trial}.toml"
+    command = [_jaxcal(), "simulate", str(ROBOT), "--method", "plane-unknown"]
+    command += ["--configs", str(3 * TOUCHES_PER_TABLE), "--out", str(data)]
+    command += ["--truth", str(truth), "--error-scale", f"{ERROR_SCALE},{ERROR_SCALE},0"]
+    command += ["--noise", str(TOUCH_NOISE), "--joint-noise", str(JOINT_NOISE)]
+    command += ["--seed", str(1000 * seed + trial), "--force"]
+    for k, (x, y, z) in enumerate(TABLES, start=1):
+        command += [f"--plane={k}:0,0,1,{z}", f"--patch={k}:{x},{y},{z},{PATCH_RADIUS},35"]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed: {done.stderr.strip()}")
+    return data, truth
 
 
 def _lengths(robot) -> dict[str, float]:
@@ -114,7 +110,7 @@ def run_cli(folder: Path, data: Path, name: str, extra: list[str]) -> tuple[dict
     out, report = folder / f"{name}.toml", folder / f"{name}.json"
     cache = folder / f"cache-{name}"
     env = dict(os.environ, JAXCAL_CACHE_DIR=str(cache))
-    command = [str(Path(sys.executable).parent / "jaxcal"), "calibrate", str(ROBOT), str(data)]
+    command = [_jaxcal(), "calibrate", str(ROBOT), str(data)]
     command += ["--method", "plane-unknown", "--holdout", "0.25", "--out", str(out)]
     command += ["--report", str(report), "--force", *extra]
     started = time.perf_counter()
@@ -137,10 +133,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         for trial in range(args.trials):
-            rng = np.random.default_rng([args.seed, trial])
-            real = jaxcal.perturb(nominal, ERRORS, rng)
-            data = folder / f"touches{trial}.csv"
-            write_data(data, nominal, real, rng)
+            data, truth = write_data(folder, trial, args.seed)
+            real = jaxcal.load_robot(truth)
             for name, extra in VARIANTS.items():
                 report, out, seconds = run_cli(folder, data, f"{name}{trial}", extra)
                 row = dict(trial=trial, variant=name, seconds=seconds)
