@@ -170,8 +170,8 @@ def patch_touches(
     pool_size: int = 4096,
 ) -> np.ndarray:
     """``n`` joint readings of ``real`` touching ``plane`` as a probe touches a table: each
-    touch within ``radius`` m of ``centre`` (a point of the plane, world frame) and the tool's
-    z axis within ``max_tilt`` rad of the plane's normal. Touches spread over the whole
+    touch within ``radius`` m of ``centre`` (a point of the plane, world frame) and the z
+    axis of the robot's first tool within ``max_tilt`` rad of the plane's normal. Touches spread over the whole
     reachable plane with the wrist at any angle pin the geometry far better than a real
     experiment does; a Monte Carlo study of one should sample like this.
 
