@@ -5,16 +5,17 @@
 The measured Motoman of issue 10 is not among the shared data; this is its experiment, built
 as close as simulation gets. The arm (benchmarks/motoman_like.toml) touches three horizontal
 tables at different heights, every touch within 0.28 m of the centre of a patch of its
-table, with the probe within 35 degrees of vertical (not touches spread over the whole reachable plane with
-the wrist at any angle, which pin the geometry much better). There are 276 touches in all. The
-real robot is the nominal one moved by 2 mm / 2 mrad per parameter; each touch lands 0.3 mm
-(one sigma) off its table, and the encoders read with 2e-5 rad noise.
+table, with the probe within 35 degrees of vertical (not touches spread over the whole
+reachable plane with the wrist at any angle, which pin the geometry much better). There are
+276 touches in all. The real robot is the nominal one moved by 2 mm / 2 mrad per parameter;
+each touch lands 0.3 mm (one sigma) off its table, and the encoders read with 2e-5 rad noise.
 
 Each trial writes the data file and the real robot with `jaxcal simulate --patch` and runs
-`jaxcal calibrate --method plane-unknown --holdout 0.25` in a fresh process with an empty compilation cache (so the time includes compiling),
-three ways: with a prior (`--prior length=0.002,angle=0.002`), with the touch noise known
-(`--noise 3e-4`), and with neither. The residuals on the fitted touches reward a collapsed
-robot, so each calibration is judged by what it was not fitted to:
+`jaxcal calibrate --method plane-unknown --holdout 0.25` in a fresh process with an empty
+compilation cache (so the time includes compiling), three ways: with a prior (`--prior
+length=0.002,angle=0.002`), with the touch noise known (`--noise 3e-4`), and with neither.
+The residuals on the fitted touches reward a collapsed robot, so each calibration is judged
+by what it was not fitted to:
 * the held-out plane distance (the report's `holdout`, against its nominal value);
 * the largest relative change of a link length (the issue's target: under 1% with a prior);
 * the largest error of a length against the real robot that made the data.

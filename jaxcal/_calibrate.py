@@ -326,9 +326,8 @@ class CalibrationResult:
         sigma: the residual standard deviation (estimated) or the noise given.
         noise, noise_source: the measurement noise the weights used, and "given",
             "estimated" (with a prior) or "residuals" (no prior: sigma from the fit).
-        prior: identified name -> prior sigma of that base parameter (`base_prior`: its own
-            and those of the dropped parameters it absorbs); implausible: the parameters
-            moved beyond their plausibility bound (name, change, bound).
+        prior: identified name -> prior sigma; implausible: the parameters moved beyond their
+            plausibility bound (name, change, bound; `plausibility_sigmas`).
         solver: 'lm' or 'gn'.
         strategy: the solve used, 'robust' or 'plain' (`_basin`); search: what the robust
             solve did (whether it searched, attempts, scale of the re-gauge), or None.
@@ -813,13 +812,11 @@ def _searched_in_vain(result: CalibrationResult) -> bool:
 
 
 def base_prior(identifiability, sigmas: dict[str, float]) -> dict[str, float]:
-    """The prior sigma of each identified (base) parameter that has one: its own and those
-    of the dropped parameters it absorbs. With the dropped ones held at nominal, a base
-    parameter estimates its own value plus sum_d beta_d (x_d - nominal_d) (the regrouping,
-    eq. 5), so its deviation from nominal has variance sigma^2 + sum_d beta_d^2 sigma_d^2.
-    The parameter's own sigma alone would call a real robot implausible for a deviation of a
-    dropped parameter (a 6 mm d6 of a probe on the last axis reads as a 27 mrad theta5).
-    Correlations between base parameters sharing a dropped one are left out (diagonal)."""
+    """The prior sigma of each identified (base) parameter that has one, with the dropped
+    parameters it absorbs: with those held at nominal, a base parameter estimates its own
+    value plus sum_d beta_d (x_d - nominal_d) (the regrouping, eq. 5), so its deviation from
+    nominal has variance sigma^2 + sum_d beta_d^2 sigma_d^2, to first order. Correlations
+    between base parameters sharing a dropped one are left out (diagonal)."""
     out = {}
     for name in identifiability.identifiable:
         if name not in sigmas:
@@ -829,6 +826,23 @@ def base_prior(identifiability, sigmas: dict[str, float]) -> dict[str, float]:
             (coef * sigmas[dropped]) ** 2 for dropped, coef in absorbed.items() if dropped in sigmas
         )
         out[name] = math.sqrt(variance)
+    return out
+
+
+def plausibility_sigmas(identifiability, sigmas: dict[str, float], plausibility) -> dict:
+    """The sigmas the plausibility bound is taken of: each base parameter's prior with what
+    it absorbs (`base_prior`), so that a real deviation of a dropped parameter is not called
+    implausible (a 6 mm d6 of a probe on the last axis reads as a 27 mrad theta5 here, where
+    5 x its own 2 mrad is 10 mrad). The first-order relation holds only for small changes:
+    the widening stops where the bound would pass the one without a prior (5 cm, 0.1 rad),
+    as for a nearly unobservable parameter whose regrouping coefficient is in the thousands.
+    The estimate itself keeps each parameter's own sigma (INTERFACE.md section 8): a prior
+    widened so far no longer holds such a parameter, and the robot slides down its valley."""
+    out = {}
+    for name, sigma in base_prior(identifiability, sigmas).items():
+        own = sigmas[name]
+        ceiling = plausibility.bound(name, None) / plausibility.sigmas
+        out[name] = min(sigma, max(own, ceiling))
     return out
 
 
@@ -868,7 +882,7 @@ def _calibrate_robot(
         prior = PriorSpec.from_table(prior)
     spec = spec.merged(prior)
     sigmas = spec.sigmas(robot.structure)
-    prior_kept = base_prior(identifiability, sigmas)
+    prior_kept = {n: sigmas[n] for n in kept_names if n in sigmas}
 
     m, b = problem.n_data_rows, len(kept)
     dof = m - b - problem.dof_used
@@ -1029,7 +1043,7 @@ def _calibrate_robot(
         [names[i] for i in checked],
         [float(x_start[i]) for i in checked],
         [float(x_final[i]) for i in checked],
-        prior_kept,
+        plausibility_sigmas(identifiability, sigmas, plausibility),
     )
     if search is not None:
         # Whether the end point fits like the truth (the robust solve's own test), for

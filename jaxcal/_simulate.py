@@ -171,9 +171,9 @@ def patch_touches(
 ) -> np.ndarray:
     """``n`` joint readings of ``real`` touching ``plane`` as a probe touches a table: each
     touch within ``radius`` m of ``centre`` (a point of the plane, world frame) and the z
-    axis of the robot's first tool within ``max_tilt`` rad of the plane's normal. Touches spread over the whole
-    reachable plane with the wrist at any angle pin the geometry far better than a real
-    experiment does; a Monte Carlo study of one should sample like this.
+    axis of the robot's first tool within ``max_tilt`` rad of the plane's normal. Touches
+    spread over the whole reachable plane with the wrist at any angle pin the geometry far
+    better than a real experiment does; a Monte Carlo study of one should sample like this.
 
     The probe's error moves each touch ``noise.sensor`` off the plane along its normal, and
     the readings carry ``noise.joints``. Raises ValueError when no touch of the plane lands in

@@ -16,6 +16,8 @@ import pytest
 from props_support import cli
 
 import jaxcal
+from jaxcal._calibrate import plausibility_sigmas
+from jaxcal._identifiability import Identifiability
 from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
 
 # --- an independent FK of the new forms ------------------------------------------------------
@@ -224,16 +226,10 @@ def test_map_estimate_of_a_linear_case_equals_its_closed_form(cartesian):
     )
     assert result.status == "converged"
     names = list(result.identifiability.identifiable)
-    dropped = list(result.identifiability.non_identifiable)
     a, base = _design_matrix(cartesian, q, names)
     x0 = np.array([cartesian.param(n) for n in names])
-    # A base parameter stands for itself plus beta x each dropped length (A_d = A beta), so
-    # its prior variance is sigma^2 (1 + sum_d beta_d^2).
-    beta = np.linalg.lstsq(a, _design_matrix(cartesian, q, dropped)[0], rcond=None)[0]
-    prior_variance = sigma**2 * (1.0 + np.sum(beta**2, axis=1))
-    assert np.max(prior_variance) > 1.5 * sigma**2  # some base parameter absorbs another
-    # min |A (x - x0) + base - y|^2 / noise^2 + sum_j (x - x0)_j^2 / prior_variance_j.
-    lhs = a.T @ a / noise**2 + np.diag(1.0 / prior_variance)
+    # min |A (x - x0) + base - y|^2 / noise^2 + |x - x0|^2 / sigma^2, in closed form.
+    lhs = a.T @ a / noise**2 + np.eye(len(names)) / sigma**2
     rhs = a.T @ (measured.reshape(-1) - base) / noise**2
     expected = x0 + np.linalg.solve(lhs, rhs)
     estimate = np.array([result.robot.param(n) for n in names])
@@ -241,42 +237,31 @@ def test_map_estimate_of_a_linear_case_equals_its_closed_form(cartesian):
     posterior = np.sqrt(np.diagonal(np.linalg.inv(lhs)))
     np.testing.assert_allclose([result.std[n] for n in names], posterior, rtol=1e-8)
     report = result.report("position")
-    for n, s, v in zip(names, posterior, prior_variance, strict=True):
+    for n, s in zip(names, posterior, strict=True):
         entry = report["identified"][n]
-        assert entry["prior_std"] == pytest.approx(np.sqrt(v), rel=1e-6)
-        assert entry["data_share"] == pytest.approx(1 - s**2 / v, rel=1e-6)
+        assert entry["prior_std"] == sigma
+        assert entry["data_share"] == pytest.approx(1 - (s / sigma) ** 2, rel=1e-8)
 
 
 def test_posterior_std_matches_the_monte_carlo_spread(cartesian):
     """The spread of MAP estimates over noise draws, the truth drawn from the prior too, is
-    the reported posterior standard deviation. Every free length of the truth deviates,
-    dropped ones included, so a base parameter's error is against what it stands for: its
-    own value plus beta x each dropped length's deviation (A_d = A beta, from the NumPy
-    oracle), whose prior is sigma^2 (1 + sum beta^2), not sigma^2."""
-    # Noise above the prior and few rows: the prior matters (with the own sigma alone, the
-    # spread is 1.26-1.61 x the reported std here).
-    sigma, noise, draws = 1e-3, 3e-3, 150
+    the reported posterior standard deviation. The truth deviates in the identifiable
+    (base) lengths only, so the prior on each base parameter is the one the truth follows."""
+    sigma, noise, draws = 1e-3, 5e-4, 150
     rng = np.random.default_rng(7)
-    q = rng.uniform(0.0, 0.5, (6, 3))
+    q = rng.uniform(0.0, 0.5, (6, 3))  # few rows: the prior matters
     measured = np.asarray(jaxcal.terminal_point(cartesian, q))
     probe = jaxcal.calibrate(
         cartesian, jaxcal.position_term(cartesian, q, measured), free=LENGTHS, noise=noise,
         prior=jaxcal.PriorSpec(length=sigma),
     )  # fmt: skip
     names = list(probe.identifiability.identifiable)
-    dropped = list(probe.identifiability.non_identifiable)
-    a, _ = _design_matrix(cartesian, q, names)
-    beta = np.linalg.lstsq(a, _design_matrix(cartesian, q, dropped)[0], rcond=None)[0]
-    assert np.max(np.abs(beta)) > 0.5  # the case tests the absorbed deviations
-    moved = names + dropped
-    index = [cartesian.parameter_names.index(n) for n in moved]
+    index = [cartesian.parameter_names.index(n) for n in names]
     errors, stds = [], None
     for _ in range(draws):
         values = np.asarray(cartesian.params).copy()
-        deviation = sigma * rng.normal(size=len(index))
-        values[index] += deviation
+        values[index] += sigma * rng.normal(size=len(index))
         truth = cartesian.with_params(values)
-        target = np.array([truth.param(n) for n in names]) + beta @ deviation[len(names) :]
         measured = np.asarray(jaxcal.terminal_point(truth, q)) + noise * rng.normal(size=(6, 3))
         result = jaxcal.calibrate(
             cartesian,
@@ -287,18 +272,57 @@ def test_posterior_std_matches_the_monte_carlo_spread(cartesian):
             identifiability=probe.identifiability,
             plausible=jaxcal.Plausibility(enabled=False),
         )
-        errors.append(np.array([result.robot.param(n) for n in names]) - target)
+        errors.append([result.robot.param(n) - truth.param(n) for n in names])
         stds = np.array([result.std[n] for n in names])
     spread = np.std(np.array(errors), axis=0)
     # With 150 draws the sample std is within ~12% of the truth (2 sigma of its own spread).
     ratio = spread / stds
     assert np.all((ratio > 0.75) & (ratio < 1.3)), ratio
     # The prior mattered: the posterior is well inside it.
-    prior_std = np.sqrt(sigma**2 * (1.0 + np.sum(beta**2, axis=1)))
-    assert np.all(stds < 0.9 * prior_std)
+    assert np.all(stds < 0.9 * sigma)
 
 
 # --- plausibility ----------------------------------------------------------------------------
+
+
+def test_a_real_deviation_of_a_dropped_parameter_is_not_implausible(cartesian):
+    """r2 stands for r2 + d4 (beta = 1): a real robot 3 mm off in each moves the base r2 by
+    6 mm, beyond 5 x its own 1 mm sigma but within 5 x sqrt(1^2 + 1^2) mm, its prior with
+    what it absorbs; 5 mm in each (10 mm) is beyond that too, and named with that bound."""
+    rng = np.random.default_rng(1)
+    q = rng.uniform(0.0, 0.5, (25, 3))
+    prior = jaxcal.PriorSpec(length=1e-3)
+    for offset, expected in ((3e-3, "converged"), (5e-3, "implausible")):
+        values = np.asarray(cartesian.params).copy()
+        for name in ("r2", "d4"):
+            values[cartesian.parameter_names.index(name)] += offset
+        measured = np.asarray(jaxcal.terminal_point(cartesian.with_params(values), q))
+        term = jaxcal.position_term(cartesian, q, measured)
+        result = jaxcal.calibrate(cartesian, term, free=LENGTHS, prior=prior, noise=1e-5)
+        assert result.identifiability.regrouping["r2"] == {"d4": pytest.approx(1.0)}
+        assert result.status == expected, result.message
+        moved = result.robot.param("r2") - cartesian.param("r2")
+        assert moved == pytest.approx(2 * offset, abs=1e-5)
+    assert [e["name"] for e in result.implausible] == ["r2"]
+    assert result.implausible[0]["bound"] == pytest.approx(5 * np.sqrt(2) * 1e-3)
+
+
+def test_plausibility_widening_stops_at_the_bounds_without_a_prior():
+    """A nearly unobservable kept parameter whose regrouping coefficient is in the thousands
+    would get a bound of metres: the widening stops at 5 cm / 0.1 rad (their sigmas at 5
+    sigmas), and never narrows a bound below the parameter's own."""
+    ident = Identifiability(
+        parameters=("theta7", "r5", "d8"), identifiable=("theta7", "r5"),
+        non_identifiable=("d8",), no_effect=(), rank=2,
+        regrouping={"theta7": {"d8": 1.0e4}, "r5": {"d8": 0.5}}, condition_number=1.0,
+        sines={}, rank_tol=1e-8, null_tol=1e-10, order=("theta7", "r5", "d8"),
+    )  # fmt: skip
+    sigmas = {"theta7": 0.005, "r5": 0.002, "d8": 0.002}
+    out = plausibility_sigmas(ident, sigmas, jaxcal.Plausibility())
+    assert out["theta7"] == pytest.approx(0.1 / 5)
+    assert out["r5"] == pytest.approx(np.hypot(0.002, 0.5 * 0.002))
+    wide_own = plausibility_sigmas(ident, {**sigmas, "theta7": 0.5}, jaxcal.Plausibility())
+    assert wide_own["theta7"] == 0.5
 
 
 def test_a_robot_moved_beyond_the_bounds_is_implausible(puma):
