@@ -632,3 +632,28 @@ def test_identifiable_says_when_calibrate_takes_the_tool_as_its_point(puma, tmp_
     code, out, _ = cli("identifiable", jaxcal.bundled_robot_path("puma560"), "--method",
                        "position", "--json")  # fmt: skip
     assert code == 0 and "tool_form" not in json.loads(out)
+
+
+def test_measured_panda_without_the_known_distance_keeps_its_scale():
+    """Point data alone cannot see the scale, and a nearly unobservable theta7 regroups the
+    tool's d8 at ~1e4 rad/m: a prior widened by that regrouping no longer holds the arm,
+    which then shrinks (git 67a4163 widened the estimate's prior so and wrote this robot
+    converged at a 5.3 mm socket distance). The vendored MUKCa Panda, trained on one tool
+    position without --distance, must keep the 50 mm (caliper) between the sockets of the
+    other position, or say it cannot."""
+    from jaxcal._bundled import bundled_path
+
+    robot = jaxcal.load_robot(jaxcal.bundled_robot_path("panda_mukca"))
+    method = jaxcal.get_method("point")
+
+    def term(name, context):
+        data = jaxcal.load_data(bundled_path("data", "mukca", name), robot, "point")
+        return method.build_term(robot, data, context)
+
+    train = term("front.csv", jaxcal.Context())
+    result = jaxcal.calibrate(robot, train, prior=jaxcal.PriorSpec(length=2e-3, angle=5e-3))
+    assert result.status in ("converged", "implausible"), result.message
+    sockets = jaxcal.Context(distances={(0, 1): 0.05})
+    held = jaxcal.validate(result.robot, term("right.csv", sockets))
+    assert abs(held["point_distances"][0]["distance"] - 0.05) < 2e-3
+    assert held["mean"] < 1.5e-3
