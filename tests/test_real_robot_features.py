@@ -640,7 +640,7 @@ def test_measured_panda_without_the_known_distance_keeps_its_scale():
     which then shrinks (git 67a4163 widened the estimate's prior so and wrote this robot
     converged at a 5.3 mm socket distance). The vendored MUKCa Panda, trained on one tool
     position without --distance, must keep the 50 mm (caliper) between the sockets of the
-    other position, or say it cannot."""
+    other position to 2 mm."""
     from jaxcal._bundled import bundled_path
 
     robot = jaxcal.load_robot(jaxcal.bundled_robot_path("panda_mukca"))
@@ -652,7 +652,7 @@ def test_measured_panda_without_the_known_distance_keeps_its_scale():
 
     train = term("front.csv", jaxcal.Context())
     result = jaxcal.calibrate(robot, train, prior=jaxcal.PriorSpec(length=2e-3, angle=5e-3))
-    assert result.status in ("converged", "implausible"), result.message
+    assert result.status == "converged", result.message
     sockets = jaxcal.Context(distances={(0, 1): 0.05})
     held = jaxcal.validate(result.robot, term("right.csv", sockets))
     assert abs(held["point_distances"][0]["distance"] - 0.05) < 2e-3
