@@ -16,7 +16,7 @@ import pytest
 from props_support import cli
 
 import jaxcal
-from jaxcal._calibrate import plausibility_sigmas
+from jaxcal._calibrate import base_prior, plausibility_sigmas
 from jaxcal._identifiability import Identifiability
 from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
 
@@ -307,16 +307,31 @@ def test_a_real_deviation_of_a_dropped_parameter_is_not_implausible(cartesian):
     assert result.implausible[0]["bound"] == pytest.approx(5 * np.sqrt(2) * 1e-3)
 
 
+def _regrouped(regrouping: dict[str, dict[str, float]]) -> Identifiability:
+    """A hand-written analysis: the kept names are regrouping's keys, the dropped ones the
+    names they absorb."""
+    kept = tuple(regrouping)
+    dropped = tuple(sorted({d for absorbed in regrouping.values() for d in absorbed}))
+    return Identifiability(
+        parameters=kept + dropped, identifiable=kept, non_identifiable=dropped, no_effect=(),
+        rank=len(kept), regrouping=regrouping, condition_number=1.0, sines={},
+        rank_tol=1e-8, null_tol=1e-10, order=kept + dropped,
+    )  # fmt: skip
+
+
+def test_base_prior_adds_the_dropped_parameters_it_absorbs():
+    """sigma_b^2 + sum beta^2 sigma_d^2 (eq. 5), written out by hand for two base
+    parameters; a base parameter without a prior of its own stays without one."""
+    ident = _regrouped({"a": {"d": 0.5}, "b": {}, "c": {"d": 2.0}})
+    out = base_prior(ident, {"a": 0.002, "b": 0.003, "d": 0.004})
+    assert out == pytest.approx({"a": np.hypot(0.002, 0.5 * 0.004), "b": 0.003})
+
+
 def test_plausibility_widening_stops_at_the_bounds_without_a_prior():
     """A nearly unobservable kept parameter whose regrouping coefficient is in the thousands
     would get a bound of metres: the widening stops at 5 cm / 0.1 rad (their sigmas at 5
     sigmas), and never narrows a bound below the parameter's own."""
-    ident = Identifiability(
-        parameters=("theta7", "r5", "d8"), identifiable=("theta7", "r5"),
-        non_identifiable=("d8",), no_effect=(), rank=2,
-        regrouping={"theta7": {"d8": 1.0e4}, "r5": {"d8": 0.5}}, condition_number=1.0,
-        sines={}, rank_tol=1e-8, null_tol=1e-10, order=("theta7", "r5", "d8"),
-    )  # fmt: skip
+    ident = _regrouped({"theta7": {"d8": 1.0e4}, "r5": {"d8": 0.5}})
     sigmas = {"theta7": 0.005, "r5": 0.002, "d8": 0.002}
     out = plausibility_sigmas(ident, sigmas, jaxcal.Plausibility())
     assert out["theta7"] == pytest.approx(0.1 / 5)

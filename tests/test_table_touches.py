@@ -12,8 +12,6 @@ import pytest
 from props_support import cli
 
 import jaxcal
-from jaxcal._calibrate import base_prior
-from jaxcal._identifiability import Identifiability
 
 MOTOMAN = Path(__file__).resolve().parents[1] / "benchmarks" / "motoman_like.toml"
 
@@ -75,26 +73,6 @@ def test_simulate_patch_writes_touches_of_the_patch(tmp_path):
     assert np.all(np.linalg.norm(points[second] - [0.5, 0.0, 0.1], axis=1) < 0.2)
     assert np.all(np.abs(axes[first, 2]) > np.cos(np.radians(35.0)))
     assert np.all(np.abs(axes[second, 0]) > np.cos(np.radians(40.0)))
-
-
-def test_base_prior_adds_the_dropped_parameters_it_absorbs():
-    """sigma_b^2 + sum beta^2 sigma_d^2 (eq. 5), written out by hand for two base
-    parameters; a base parameter without a prior of its own stays without one."""
-    ident = Identifiability(
-        parameters=("a", "b", "c", "d"),
-        identifiable=("a", "b", "c"),
-        non_identifiable=("d",),
-        no_effect=(),
-        rank=3,
-        regrouping={"a": {"d": 0.5}, "b": {}, "c": {"d": 2.0}},
-        condition_number=1.0,
-        sines={},
-        rank_tol=1e-8,
-        null_tol=1e-10,
-        order=("a", "b", "c", "d"),
-    )
-    out = base_prior(ident, {"a": 0.002, "b": 0.003, "d": 0.004})
-    assert out == pytest.approx({"a": np.hypot(0.002, 0.5 * 0.004), "b": 0.003})
 
 
 @pytest.fixture(scope="module")
