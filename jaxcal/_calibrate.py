@@ -58,6 +58,19 @@ _MAD_TO_SIGMA = 1.4826
 _HUBER_C = 1.345
 _CAUCHY_C = 2.3849
 _IRLS_MAX_ROUNDS = 20
+OUTLIER_POLICIES = ("reject", "keep")
+# Gross outliers (a mislabeled point, a misread touch): a configuration whose residual size
+# exceeds OUTLIER_RATIO x the median size of its term's kept configurations (and
+# OUTLIER_FLOOR, in the rows' units) after the fit. 8 x the median is 5.4 sigma for a plane
+# distance (median |r| = 0.674 sigma) and 12 sigma for a 3-D point (median chi_3 = 1.54
+# sigma): Gaussian noise never reaches it. At most OUTLIER_MAX_SHARE of a term's
+# configurations go, and each point / plane / anchor keeps at least OUTLIER_LABEL_KEEP of its
+# own: beyond that the model misfits, and nothing is rejected.
+OUTLIER_RATIO = 8.0
+OUTLIER_FLOOR = 1e-6
+OUTLIER_MAX_SHARE = 0.1
+OUTLIER_LABEL_KEEP = 3
+_OUTLIER_ROUNDS = 5
 # Weak data: an identifiable parameter whose column in the data's own W is within this sine of
 # the span of the others (columns scaled to unit norm), or a condition number beyond
 # WEAK_CONDITION, is not excited by the data.
@@ -353,6 +366,8 @@ class CalibrationResult:
     condition_number: float
     loss: str = "linear"
     downweighted: tuple = ()
+    outliers: str = "reject"
+    rejected: tuple = ()
     excitation: dict | None = None
     solver_status: str = ""
     covariance: np.ndarray | None = None
@@ -499,6 +514,8 @@ class CalibrationResult:
             "implausible": [dict(e) for e in self.implausible],
             "loss": self.loss,
             "downweighted": list(self.downweighted),
+            "outliers": self.outliers,
+            "rejected": [dict(r) for r in self.rejected],
             "data_excitation": self.excitation,
             "flagged": self.flagged(),
             "correlation": self.correlation(),
@@ -560,7 +577,8 @@ def _robust_weights(problem: Problem, residuals: np.ndarray, base_weights, loss:
         rows = rows.reshape(term.n_configs, -1)
         cursor += term.n_rows
         size = np.linalg.norm(rows, axis=1) / np.maximum(np.asarray(base), 1e-300)
-        scale = max(_MAD_TO_SIGMA * float(np.median(size)), 1e-12)
+        active = np.asarray(base) > 0  # rejected outliers carry no weight
+        scale = max(_MAD_TO_SIGMA * float(np.median(size[active])), 1e-12)
         if loss == "huber":
             limit = _HUBER_C * scale
             w = np.minimum(1.0, limit / np.maximum(size, 1e-300))
@@ -569,6 +587,61 @@ def _robust_weights(problem: Problem, residuals: np.ndarray, base_weights, loss:
             w = 1.0 / (1.0 + (size / limit) ** 2)
         out.append(w)
     return out
+
+
+def _configuration_sizes(problem: Problem, x) -> list[np.ndarray]:
+    """Per term, each configuration's residual size at x, unweighted but measured against the
+    points fitted with the term's weights (`configuration_sizes`; for pose data the position
+    and orientation errors together, as their rows are)."""
+    sizes = []
+    for size, rotation in jax.device_get(_sizes(problem, x, x))[1]:
+        size = np.asarray(size)
+        sizes.append(size if rotation is None else np.hypot(size, np.asarray(rotation)))
+    return sizes
+
+
+def _gross_outliers(problem: Problem, sizes, kept_masks):
+    """Per term, a mask of its gross outliers (see OUTLIER_RATIO) among configurations of
+    ``sizes`` (`_configuration_sizes`), the median over ``kept_masks``; and per term that
+    median."""
+    masks, medians = [], []
+    for term, size, keep in zip(problem.terms, sizes, kept_masks, strict=True):
+        counted = keep & (np.asarray(term.weight) > 0)
+        median = float(np.median(size[counted])) if counted.any() else 0.0
+        out = (np.asarray(term.weight) > 0) & (size > max(OUTLIER_RATIO * median, OUTLIER_FLOOR))
+        labels = np.asarray(term.labels)
+        for label in np.unique(labels):
+            own = labels == label
+            if np.count_nonzero(own & ~out) < min(OUTLIER_LABEL_KEEP, np.count_nonzero(own)):
+                out[own] = False
+        if np.count_nonzero(out) > OUTLIER_MAX_SHARE * term.n_configs:
+            out[:] = False
+        masks.append(out)
+        medians.append(median)
+    return masks, medians
+
+
+def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[np.ndarray]:
+    """Per term, the point data's configurations far from their point at the start: rows
+    ``rows`` (`_data_rows` at the nominal robot: each terminal point minus its group's mean)
+    re-centred on the group's coordinate-wise median, a location the outliers cannot drag,
+    then the OUTLIER_RATIO rule of `_gross_outliers`. Other terms: none."""
+    sizes, cursor = [], 0
+    for term, base in zip(problem.terms, base_weights, strict=True):
+        block = rows[cursor : cursor + term.n_configs * term.rows_per_config]
+        cursor += term.n_rows
+        if term.method != "point":
+            sizes.append(np.zeros(term.n_configs))
+            continue
+        block = block.reshape(term.n_configs, -1) / np.maximum(np.asarray(base), 1e-300)[:, None]
+        labels = np.asarray(term.labels)
+        centred = np.empty_like(block)
+        for label in np.unique(labels):
+            own = labels == label
+            centred[own] = block[own] - np.median(block[own], axis=0)
+        sizes.append(np.linalg.norm(centred, axis=1))
+    masks, _ = _gross_outliers(problem, sizes, [np.ones(t.n_configs, bool) for t in problem.terms])
+    return masks
 
 
 def _scaled(problem: Problem, weights, factor: float) -> Problem:
@@ -659,6 +732,7 @@ def calibrate(
     plausible: Plausibility | None = None,
     regular_tools: bool = True,
     strategy: str = "robust",
+    outliers: str = "reject",
 ) -> CalibrationResult:
     """Identify the robot's base parameters (and unknown planes, anchors) from data terms.
 
@@ -701,6 +775,13 @@ def calibrate(
             with restarts, a change of representative back to the base set, a polish); the
             plain solve elsewhere. ``"plain"``: Levenberg-Marquardt / Gauss-Newton over the
             base set from the nominal robot, nothing else.
+        outliers: ``"reject"`` (default): after the fit, configurations whose residual
+            exceeds 8 x the median of their term's (OUTLIER_RATIO: a mislabeled point, a
+            misread touch; Gaussian noise never gets there) are rejected and the fit redone,
+            until the set is stable; at most 10% of a term's configurations, each point /
+            plane keeping 3 of its own (more is a misfit, and nothing goes). The result's
+            ``rejected`` lists them; every later step (noise estimate, robust loss,
+            covariance, ``rms_after``) uses the rest. ``"keep"``: every row counts.
     Raises:
         ValueError: for an unknown solver or loss, bad patterns, too few measurements for the
             unknowns, or weak data.
@@ -712,7 +793,7 @@ def calibrate(
     settings = dict(
         solver=solver, options=options, prefer=prefer, seed=seed, loss=loss,
         allow_weak_data=allow_weak_data, free=free, fix=fix, noise=noise, plausible=plausible,
-        strategy=strategy,
+        strategy=strategy, outliers=outliers,
     )  # fmt: skip
     regular = with_point_tools(robot)
     tool_names = sorted(set(robot.parameter_names) - set(regular.parameter_names))
@@ -849,6 +930,7 @@ def plausibility_sigmas(identifiability, sigmas: dict[str, float], plausibility)
 def _calibrate_robot(
     robot: Robot, terms, *, solver, options, prefer, identifiability, seed, loss,
     allow_weak_data, free, fix, prior, noise, plausible, strategy="robust", synthetic=None,
+    outliers="reject",
 ) -> CalibrationResult:  # fmt: skip
     """`calibrate` on the robot as given (its own tool forms); ``synthetic``: the structural
     analysis's configurations, when given none (see `structural_identifiability`)."""
@@ -859,6 +941,8 @@ def _calibrate_robot(
         raise ValueError(f"unknown strategy {strategy!r}; use {' or '.join(STRATEGIES)}")
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}; use {', '.join(LOSSES)}")
+    if outliers not in OUTLIER_POLICIES:
+        raise ValueError(f"unknown outliers policy {outliers!r}; use 'reject' or 'keep'")
     if noise is not None and not (math.isfinite(noise) and noise > 0):
         raise ValueError(f"noise {noise} must be a positive number (m)")
     if isinstance(terms, Term):
@@ -897,6 +981,14 @@ def _calibrate_robot(
     x0 = problem.initial_vector(robot)
     options = options or SolverOptions()
     base_weights = [np.asarray(t.weight) for t in problem.terms]
+    data0 = np.asarray(_data_rows(problem, x0))
+    rms_before = float(np.sqrt(np.mean(data0**2)))
+    screened = [np.zeros(t.n_configs, dtype=bool) for t in problem.terms]
+    if outliers == "reject":
+        # Point data are screened at the start too: a row recorded under another point's id
+        # can drag the first fit into a valley where nothing looks like an outlier.
+        screened = _screened_points(problem, data0, base_weights)
+        base_weights = [np.where(o, 0.0, w) for o, w in zip(screened, base_weights, strict=True)]
 
     if prior_kept:
         center, inv_sigma, mask = prior_vectors(names, prior_kept, np.asarray(x0))
@@ -927,8 +1019,6 @@ def _calibrate_robot(
             seed=seed, unit=row_scale, noise=noise,
         )  # fmt: skip
     iterations = int(solution.iterations)
-    data0 = np.asarray(_data_rows(problem, x0))
-    rms_before = float(np.sqrt(np.mean(data0**2)))
 
     if prior_kept and noise is None:
         # Empirical Bayes: the noise that makes the data rows' mean square, over their
@@ -968,16 +1058,75 @@ def _calibrate_robot(
             evidence = -float(solution.cost) - 0.5 * log_det - m * np.log(estimate)
             return estimate, solution, rounds, evidence
 
-        first = solution
-        ends = [
-            fixed_point(max(rms_before, 1e-12), first),
-            fixed_point(max(rms_before * 1e-3, 1e-12), first),
-        ]
-        ends = [e for e in ends if np.isfinite(e[3])] or ends
-        estimate, solution, _, _ = max(ends, key=lambda e: e[3])
-        iterations += sum(e[2] for e in ends)
-        row_scale = 1.0 / estimate
+        def empirical_bayes(first):
+            ends = [
+                fixed_point(max(rms_before, 1e-12), first),
+                fixed_point(max(rms_before * 1e-3, 1e-12), first),
+            ]
+            ends = [e for e in ends if np.isfinite(e[3])] or ends
+            estimate, solution, _, _ = max(ends, key=lambda e: e[3])
+            return 1.0 / estimate, solution, sum(e[2] for e in ends)
+
+        row_scale, solution, rounds = empirical_bayes(solution)
+        iterations += rounds
         solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
+
+    rejected = []
+    if outliers == "reject":
+        # Gross outliers go before the robust weights and the covariance read the residuals
+        # (and after the noise estimate, which weighs the data against a prior: before it the
+        # prior holds the robot at nominal): reject, refit from the fit, and repeat until the
+        # set is stable (a rejected configuration comes back when a new fit explains it).
+        own_weights = [np.asarray(t.weight) for t in problem.terms]
+        m_all, dof_all = m, dof
+        lost = sum(int(np.count_nonzero(o)) * t.rows_per_config
+                   for o, t in zip(screened, problem.terms, strict=True))  # fmt: skip
+        m, dof = m_all - lost, dof_all - lost
+        start_scale = 1.0 / noise if noise is not None else 1.0
+        out = screened
+        for _ in range(_OUTLIER_ROUNDS):
+            x_now = jnp.asarray(x_ref).at[jnp.asarray(kept)].set(solution.x)
+            # Sizes against the points the fit used (rejected rows do not pull them); built
+            # like the result's problem (its prior too, which sizes do not read) so that the
+            # report's residuals reuse this compiled program.
+            fitted = _scaled(
+                problem, [np.where(o, 0.0, w) for o, w in zip(out, own_weights, strict=True)], 1.0
+            ).with_prior(prior_rows)
+            sizes = _configuration_sizes(fitted, x_now)
+            new, medians = _gross_outliers(problem, sizes, [~o for o in out])
+            if all(np.array_equal(a, c) for a, c in zip(new, out, strict=True)):
+                break
+            out = new
+            base_weights = [np.where(o, 0.0, w) for o, w in zip(out, own_weights, strict=True)]
+            lost = sum(int(np.count_nonzero(o)) * t.rows_per_config
+                       for o, t in zip(out, problem.terms, strict=True))  # fmt: skip
+            m, dof = m_all - lost, dof_all - lost
+            # From the start again, not from the fit: the outliers bent it, and the bent robot
+            # can be a local minimum of the other rows (measured on a Panda with six rows of
+            # one socket recorded as the other's: from the fit, 3.8 mm RMS; from the start,
+            # 0.2 mm).
+            refit = _scaled(problem, base_weights, start_scale).with_prior(prior_rows)
+            solution = solve_jit(
+                refit.restrict(kept, x_ref), options, solver, x_ref[jnp.asarray(kept)]
+            )
+            iterations += int(solution.iterations)
+            if prior_kept and noise is None:
+                # The noise estimate again without them (their share of it weighs the prior
+                # too much against the data).
+                row_scale, solution, rounds = empirical_bayes(solution)
+                iterations += rounds
+            solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
+        for t_index, (o, size, median) in enumerate(zip(out, sizes, medians, strict=True)):
+            for row in np.flatnonzero(o):
+                rejected.append({
+                    "term": t_index,
+                    "configuration": int(row),
+                    "label": int(problem.terms[t_index].label_ids[
+                        int(np.asarray(problem.terms[t_index].labels)[row])])
+                    if problem.terms[t_index].method in (PLANE, "point", "distance") else None,
+                    "size": float(size[row]),
+                    "median": median,
+                })  # fmt: skip
 
     downweighted = []
     robust_weights = None
@@ -1008,7 +1157,14 @@ def _calibrate_robot(
                 )
 
     cov_unit, singular, x_final, rows = jax.device_get(_finish(solved, solution, x_ref, kept))
-    final = np.asarray(_data_rows(problem, jnp.asarray(x_final)))
+    # Unscaled rows, with the points the fit used (rejected outliers do not pull them).
+    final = np.asarray(_data_rows(_scaled(problem, base_weights, 1.0), jnp.asarray(x_final)))
+    # The fit's RMS is over the rows it used (rejected outliers are reported on their own).
+    used = np.concatenate([
+        np.concatenate([np.repeat(np.asarray(w) > 0, t.rows_per_config),
+                        np.ones(t.n_rows - t.n_configs * t.rows_per_config, dtype=bool)])
+        for w, t in zip(base_weights, problem.terms, strict=True)
+    ])  # fmt: skip
     if noise is not None or prior_kept:
         cov = cov_unit
         sigma = 1.0 / row_scale
@@ -1094,13 +1250,15 @@ def _calibrate_robot(
         message=message,
         iterations=iterations,
         rms_before=rms_before,
-        rms_after=float(np.sqrt(np.mean(final**2))),
+        rms_after=float(np.sqrt(np.mean(final[used] ** 2))),
         std=std,
         sigma=float(sigma),
         solver=solver,
         condition_number=condition,
         loss=loss,
         downweighted=tuple(downweighted),
+        outliers=outliers,
+        rejected=tuple(rejected),
         excitation=excitation,
         solver_status=solver_status,
         covariance=np.asarray(cov),

@@ -260,15 +260,22 @@ def terminal_points(structure: RobotStructure, params, term: Term):
     return terminal_xyz(structure, params, term.joints.T, _tools_arg(structure, term))
 
 
-def _group_means(term: Term, coords):
-    """Per point group, the mean of each coordinate: (n_labels,) arrays."""
+def _group_sums(term: Term, values):
+    """Per point group, the sum of ``values`` over its configurations: (n_labels,)."""
     if term.group_size:
-        shape = (term.n_labels, term.group_size)
-        return [jnp.mean(c.reshape(shape), axis=1) for c in coords]
-    counts = jax.ops.segment_sum(jnp.ones_like(coords[0]), term.labels, num_segments=term.n_labels)
-    return [
-        jax.ops.segment_sum(c, term.labels, num_segments=term.n_labels) / counts for c in coords
-    ]
+        return jnp.sum(values.reshape(term.n_labels, term.group_size), axis=1)
+    return jax.ops.segment_sum(values, term.labels, num_segments=term.n_labels)
+
+
+def _group_means(term: Term, coords):
+    """Per point group, the weighted mean of each coordinate: (n_labels,) arrays. Weights w^2
+    (the configuration weights squared): the least-squares point of the weighted rows
+    w_i (P_i - P), so a down-weighted or rejected configuration (weight 0) does not pull the
+    point the other rows are measured against; the plain mean at equal weights."""
+    w2 = term.weight**2
+    total = _group_sums(term, w2)
+    total = jnp.where(total > 0, total, 1.0)  # a group of zero weight: its rows count nothing
+    return [_group_sums(term, w2 * c) / total for c in coords]
 
 
 def _orientation_error(model, rotvecs):
@@ -448,7 +455,9 @@ def weighted_rows(structure: RobotStructure, params, unknowns, term: Term) -> ja
     rows = (term.weight[:, None] * term_residual(structure, params, unknowns, term)).reshape(-1)
     if not term.pairs:
         return rows
-    pair = jnp.mean(term.weight) * _pair_weights(term) * pair_residual(structure, params, term)
+    # The mean over the configurations that count (a rejected outlier has weight 0).
+    mean_weight = jnp.sum(term.weight) / jnp.maximum(jnp.sum(term.weight > 0), 1)
+    pair = mean_weight * _pair_weights(term) * pair_residual(structure, params, term)
     return jnp.concatenate([rows, pair])
 
 
@@ -457,7 +466,9 @@ def _pair_weights(term: Term) -> jax.Array:
     two fitted points (group means of n_a and n_b configurations) to noise x sqrt(1/n_a +
     1/n_b), and a caliper-checked artefact is known better than that, so its row weighs as
     much as the data that fit the two points."""
-    counts = jax.ops.segment_sum(jnp.ones(term.n_configs), term.labels, num_segments=term.n_labels)
+    # Effective counts (sum w^2)^2 / sum w^4 of the weighted means: n at equal weights.
+    w2 = term.weight**2
+    counts = _group_sums(term, w2) ** 2 / jnp.maximum(_group_sums(term, w2**2), 1e-300)
     return jnp.stack([1.0 / jnp.sqrt(1.0 / counts[a] + 1.0 / counts[b]) for a, b in term.pairs])
 
 

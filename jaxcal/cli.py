@@ -302,6 +302,7 @@ def cmd_calibrate(args) -> int:
         noise=args.noise,
         plausible=plausible,
         strategy=args.strategy,
+        outliers=args.outliers,
     )
     method_label = "+".join([args.method] + [e[0] for e in extras])
     report = result.report(method_label)
@@ -408,11 +409,38 @@ def _print_calibration(result, report) -> None:
             f"{report['loss']} loss down-weighted {len(report['downweighted'])} "
             f"configuration(s): {rows}{f' and {more} more' if more > 0 else ''}"
         )
+    if report.get("rejected"):
+        print(f"warning: {_rejected_line(report['rejected'])}")
     if report["flagged"]:
         print(
             f"warning: relative standard deviation above 50% for "
             f"{', '.join(report['flagged'])} (poorly determined by these data)"
         )
+
+
+def _rejected_line(rejected: list[dict]) -> str:
+    """One line on the rejected gross outliers: where they are, how far off, the fix."""
+    by_term: dict[int, list[dict]] = {}
+    for entry in rejected:
+        by_term.setdefault(entry["term"], []).append(entry)
+    parts = []
+    for t, entries in by_term.items():
+        rows = ", ".join(
+            str(e["configuration"]) + (f" (id {e['label']})" if e["label"] is not None else "")
+            for e in entries[:12]
+        )
+        more = f" and {len(entries) - 12} more" if len(entries) > 12 else ""
+        sizes = [e["size"] for e in entries]
+        parts.append(
+            f"data set {t}: configuration(s) {rows}{more} at {min(sizes):.3g}-{max(sizes):.3g} "
+            f"(median {entries[0]['median']:.3g})"
+        )
+    return (
+        f"{len(rejected)} gross outlier(s) left out of the fit (residual above 8 x the "
+        f"median; configurations counted from 0 among the rows fitted): {'; '.join(parts)}. "
+        "Check those rows (a point or plane id mislabeled, a bad reading), or pass "
+        "--outliers keep to fit them"
+    )
 
 
 # ----------------------------------------------------------------------------- validate
@@ -714,6 +742,14 @@ def make_parser() -> Parser:
         choices=("linear", "huber", "cauchy"),
         default="linear",
         help="robust loss against outliers (default linear: least squares)",
+    )
+    p.add_argument(
+        "--outliers",
+        choices=("reject", "keep"),
+        default="reject",
+        help="reject (default): configurations whose residual after the fit exceeds 8 x "
+        "the median of their data (a mislabeled point, a misread touch) are left out and the "
+        "fit redone, at most 10%% of each data set; keep: fit every row",
     )
     p.add_argument(
         "--allow-weak-data",

@@ -46,17 +46,21 @@ def _held_out_error(robot, plane, held):
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_outliers_do_not_spoil_the_calibration(puma, touches, loss):
+    """The robust losses alone (outliers="keep": the default would reject these misfires
+    before any loss sees them, `tests/test_outliers.py`)."""
     plane, clean, dirty, bad, held = touches
     reference = jaxcal.calibrate(puma, jaxcal.plane_term(puma, clean, {0: plane}, unknown=False))
     ident = reference.identifiability
     plain = jaxcal.calibrate(
-        puma, jaxcal.plane_term(puma, dirty, {0: plane}, unknown=False), identifiability=ident
-    )
+        puma, jaxcal.plane_term(puma, dirty, {0: plane}, unknown=False), identifiability=ident,
+        outliers="keep",
+    )  # fmt: skip
     robust = jaxcal.calibrate(
         puma,
         jaxcal.plane_term(puma, dirty, {0: plane}, unknown=False),
         identifiability=ident,
         loss=loss,
+        outliers="keep",
     )
     clean_error = _held_out_error(reference.robot, plane, held)
     assert robust.status == "converged"
