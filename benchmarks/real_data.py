@@ -71,6 +71,7 @@ def panda(root: Path, robot_name: str, prior) -> dict:
                 "iterations": result.iterations,
                 "seconds": seconds,
                 "train_mae": jaxcal.validate(result.robot, train_term)["mean"],
+                "rejected": [r["configuration"] for r in result.rejected],
                 "tests": tests,
             }
         )
@@ -95,7 +96,7 @@ def irb120(root: Path, prior, folds: int = 6) -> dict:
     n = joints.shape[0]
     rng = np.random.default_rng(0)
     order = rng.permutation(n)
-    held_means, nominal_means, statuses, seconds = [], [], [], []
+    held_means, nominal_means, statuses, seconds, rejected = [], [], [], [], []
     for fold in range(folds):
         test = np.sort(order[fold::folds])
         train = np.setdiff1d(np.arange(n), test)
@@ -112,6 +113,7 @@ def irb120(root: Path, prior, folds: int = 6) -> dict:
         result = jaxcal.calibrate(robot, term(train), prior=prior)
         seconds.append(time.perf_counter() - started)
         statuses.append(result.status)
+        rejected.append(len(result.rejected))
         held_means.append(jaxcal.validate(result.robot, term(test))["mean"] * len(test))
         nominal_means.append(jaxcal.validate(robot, term(test))["mean"] * len(test))
     single = []
@@ -127,6 +129,7 @@ def irb120(root: Path, prior, folds: int = 6) -> dict:
                 "status": result.status,
                 "tool_form": result.tool_form,
                 "iterations": result.iterations,
+                "rejected": len(result.rejected),
                 "held_out_mean": jaxcal.validate(result.robot, held_terms)["mean"],
                 "nominal_mean": jaxcal.validate(one, held_terms)["mean"],
             }
@@ -137,6 +140,7 @@ def irb120(root: Path, prior, folds: int = 6) -> dict:
         "cv_mean": float(np.sum(held_means) / n),
         "nominal_mean": float(np.sum(nominal_means) / n),
         "statuses": statuses,
+        "rejected": rejected,
         "seconds": seconds,
         "single": single,
     }
@@ -178,18 +182,26 @@ def main(argv=None) -> int:
                         f"{row['train_mae'] * 1e3:.3f} mm  held-out MAE {np.mean(before) * 1e3:.2f}"
                         f" -> {np.mean(after) * 1e3:.3f} mm (worst {max(after) * 1e3:.3f})  "
                         f"sockets {min(gaps) * 1e3:.2f}-{max(gaps) * 1e3:.2f} mm"
+                        + (f"  rejected {row['rejected']}" if row["rejected"] else "")
                     )
+                    for test, t in row["tests"].items():
+                        print(
+                            f"      {test:<13} {t['mae_before'] * 1e3:6.2f} -> "
+                            f"{t['mae_after'] * 1e3:.3f} mm, sockets "
+                            f"{t['socket_distance'] * 1e3:.2f} mm"
+                        )
             else:
                 print(
                     f"  3 tools, 108 rows, {result['folds']}-fold CV: held-out mean "
                     f"{result['nominal_mean'] * 1e3:.2f} -> {result['cv_mean'] * 1e3:.3f} mm; "
-                    f"{sorted(set(result['statuses']))}; {max(result['seconds']):.1f} s max"
+                    f"{sorted(set(result['statuses']))}; {max(result['seconds']):.1f} s max; "
+                    f"rejected per fold {result['rejected']}"
                 )
                 for entry in result["single"]:
                     print(
                         f"  {entry['file']}: {entry['status']} ({entry['tool_form']} tool), "
                         f"held-out mean {entry['nominal_mean'] * 1e3:.2f} -> "
-                        f"{entry['held_out_mean'] * 1e3:.3f} mm"
+                        f"{entry['held_out_mean'] * 1e3:.3f} mm, {entry['rejected']} rejected"
                     )
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2, default=float) + "\n")

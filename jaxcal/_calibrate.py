@@ -30,6 +30,7 @@ from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_p
 from ._measurements import PLANE, Term, configuration_sizes
 from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._observation import analysis_jacobian
+from ._outliers import OUTLIER_POLICIES, gross_outliers, sizes_about_medians
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
 from ._robot import (
@@ -58,19 +59,7 @@ _MAD_TO_SIGMA = 1.4826
 _HUBER_C = 1.345
 _CAUCHY_C = 2.3849
 _IRLS_MAX_ROUNDS = 20
-OUTLIER_POLICIES = ("reject", "keep")
-# Gross outliers (a mislabeled point, a misread touch): a configuration whose residual size
-# exceeds OUTLIER_RATIO x the median size of its term's kept configurations (and
-# OUTLIER_FLOOR, in the rows' units) after the fit. 8 x the median is 5.4 sigma for a plane
-# distance (median |r| = 0.674 sigma) and 12 sigma for a 3-D point (median chi_3 = 1.54
-# sigma): Gaussian noise never reaches it. At most OUTLIER_MAX_SHARE of a term's
-# configurations go, and each point / plane / anchor keeps at least OUTLIER_LABEL_KEEP of its
-# own: beyond that the model misfits, and nothing is rejected.
-OUTLIER_RATIO = 8.0
-OUTLIER_FLOOR = 1e-6
-OUTLIER_MAX_SHARE = 0.1
-OUTLIER_LABEL_KEEP = 3
-_OUTLIER_ROUNDS = 5
+_OUTLIER_ROUNDS = 5  # reject-and-refit rounds at most (`_outliers`)
 # Weak data: an identifiable parameter whose column in the data's own W is within this sine of
 # the span of the others (columns scaled to unit norm), or a condition number beyond
 # WEAK_CONDITION, is not excited by the data.
@@ -600,32 +589,11 @@ def _configuration_sizes(problem: Problem, x) -> list[np.ndarray]:
     return sizes
 
 
-def _gross_outliers(problem: Problem, sizes, kept_masks):
-    """Per term, a mask of its gross outliers (see OUTLIER_RATIO) among configurations of
-    ``sizes`` (`_configuration_sizes`), the median over ``kept_masks``; and per term that
-    median."""
-    masks, medians = [], []
-    for term, size, keep in zip(problem.terms, sizes, kept_masks, strict=True):
-        counted = keep & (np.asarray(term.weight) > 0)
-        median = float(np.median(size[counted])) if counted.any() else 0.0
-        out = (np.asarray(term.weight) > 0) & (size > max(OUTLIER_RATIO * median, OUTLIER_FLOOR))
-        labels = np.asarray(term.labels)
-        for label in np.unique(labels):
-            own = labels == label
-            if np.count_nonzero(own & ~out) < min(OUTLIER_LABEL_KEEP, np.count_nonzero(own)):
-                out[own] = False
-        if np.count_nonzero(out) > OUTLIER_MAX_SHARE * term.n_configs:
-            out[:] = False
-        masks.append(out)
-        medians.append(median)
-    return masks, medians
-
-
 def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[np.ndarray]:
     """Per term, the point data's configurations far from their point at the start: rows
     ``rows`` (`_data_rows` at the nominal robot: each terminal point minus its group's mean)
-    re-centred on the group's coordinate-wise median, a location the outliers cannot drag,
-    then the OUTLIER_RATIO rule of `_gross_outliers`. Other terms: none."""
+    about the group's median (`sizes_about_medians`), then the rule of `gross_outliers`.
+    Other terms: none."""
     sizes, cursor = [], 0
     for term, base in zip(problem.terms, base_weights, strict=True):
         block = rows[cursor : cursor + term.n_configs * term.rows_per_config]
@@ -634,13 +602,9 @@ def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[n
             sizes.append(np.zeros(term.n_configs))
             continue
         block = block.reshape(term.n_configs, -1) / np.maximum(np.asarray(base), 1e-300)[:, None]
-        labels = np.asarray(term.labels)
-        centred = np.empty_like(block)
-        for label in np.unique(labels):
-            own = labels == label
-            centred[own] = block[own] - np.median(block[own], axis=0)
-        sizes.append(np.linalg.norm(centred, axis=1))
-    masks, _ = _gross_outliers(problem, sizes, [np.ones(t.n_configs, bool) for t in problem.terms])
+        sizes.append(sizes_about_medians(term, block))
+    everything = [np.ones(t.n_configs, dtype=bool) for t in problem.terms]
+    masks, _ = gross_outliers(problem.terms, sizes, everything)
     return masks
 
 
@@ -1093,7 +1057,7 @@ def _calibrate_robot(
                 problem, [np.where(o, 0.0, w) for o, w in zip(out, own_weights, strict=True)], 1.0
             ).with_prior(prior_rows)
             sizes = _configuration_sizes(fitted, x_now)
-            new, medians = _gross_outliers(problem, sizes, [~o for o in out])
+            new, medians = gross_outliers(problem.terms, sizes, [~o for o in out])
             if all(np.array_equal(a, c) for a, c in zip(new, out, strict=True)):
                 break
             out = new

@@ -475,6 +475,18 @@ def cmd_validate(args) -> int:
             f"  points {pair['a']}-{pair['b']}: {pair['distance']:.6g} m "
             f"(known {pair['known']:.6g}, error {pair['error']:+.3g})"
         )
+    if doc["outliers"]:
+        rows = ", ".join(str(o["configuration"]) for o in doc["outliers"][:12])
+        more = len(doc["outliers"]) - 12
+        sizes = [o["size"] for o in doc["outliers"]]
+        print(
+            f"warning: {len(sizes)} configuration(s) of these data are gross outliers "
+            f"({rows}{f' and {more} more' if more > 0 else ''}, counted from 0: "
+            f"{min(sizes):.3g}-{max(sizes):.3g} m off where the median is "
+            f"{doc['outliers'][0]['median']:.3g}; about each point's median for point data), "
+            "and the figures above count them: check those rows (a point or plane id "
+            "mislabeled, a bad reading)"
+        )
     return 0
 
 

@@ -193,6 +193,12 @@ def test_a_measured_mislabeled_stretch_is_rejected():
     assert all(abs(r["size"] - 0.05) < 2e-3 for r in result.rejected)  # the other socket
     held = jaxcal.validate(result.robot, term("right.csv"))
     assert abs(held["point_distances"][0]["distance"] - 0.05) < 2e-4
-    assert held["mean"] < 0.5e-3
+    assert held["mean"] < 0.5e-3 and held["outliers"] == []
+    # validate names the six in the file it is given (about each socket's median), and its
+    # figures still count them: the socket mean they drag sits 8 mm off.
+    own = jaxcal.validate(result.robot, term("left.csv"))
+    assert [o["configuration"] for o in own["outliers"]] == list(range(30, 36))
+    assert all(abs(o["size"] - 0.05) < 2e-3 for o in own["outliers"])
+    assert own["point_distances"][0]["distance"] < 0.045
     kept = jaxcal.calibrate(robot, term("left.csv"), prior=prior, outliers="keep")
     assert jaxcal.validate(kept.robot, term("right.csv"))["mean"] > 3e-3

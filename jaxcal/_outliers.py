@@ -1,0 +1,58 @@
+"""Gross outliers: a mislabeled point, a misread touch, a reflector seen through a reflection.
+
+A configuration is a gross outlier when its residual size exceeds OUTLIER_RATIO x the median
+size of its data set's other configurations (and OUTLIER_FLOOR, in the rows' units). 8 x the
+median is 5.4 sigma for a plane distance (median |r| = 0.674 sigma) and 12 sigma for a 3-D
+point (median chi_3 = 1.54 sigma): Gaussian noise never gets there. At most
+OUTLIER_MAX_SHARE of a data set's configurations are outliers, and each point / plane keeps
+at least OUTLIER_LABEL_KEEP of its own: beyond that the model (or the whole data set) is
+wrong, not a few rows, and none is called an outlier.
+
+`calibrate` rejects them and refits (`_calibrate`); `validate` names them without changing
+its figures (`_validate`). For point data the size is taken about the group's coordinate-wise
+median (`sizes_about_medians`): a row recorded under another point's id drags the group's
+mean towards it, and every row then looks off by a share of the gap.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+OUTLIER_POLICIES = ("reject", "keep")
+OUTLIER_RATIO = 8.0
+OUTLIER_FLOOR = 1e-6
+OUTLIER_MAX_SHARE = 0.1
+OUTLIER_LABEL_KEEP = 3
+
+
+def gross_outliers(terms, sizes, kept_masks):
+    """Per term, a mask of its gross outliers among its configurations' ``sizes``, the median
+    taken over ``kept_masks`` (and configurations of positive weight); and per term that
+    median."""
+    masks, medians = [], []
+    for term, size, keep in zip(terms, sizes, kept_masks, strict=True):
+        weighted = np.asarray(term.weight) > 0
+        counted = keep & weighted
+        median = float(np.median(size[counted])) if counted.any() else 0.0
+        out = weighted & (size > max(OUTLIER_RATIO * median, OUTLIER_FLOOR))
+        labels = np.asarray(term.labels)
+        for label in np.unique(labels):
+            own = labels == label
+            if np.count_nonzero(own & ~out) < min(OUTLIER_LABEL_KEEP, np.count_nonzero(own)):
+                out[own] = False
+        if np.count_nonzero(out) > OUTLIER_MAX_SHARE * term.n_configs:
+            out[:] = False
+        masks.append(out)
+        medians.append(median)
+    return masks, medians
+
+
+def sizes_about_medians(term, points: np.ndarray) -> np.ndarray:
+    """Point data: each configuration's distance from its group's coordinate-wise median of
+    ``points`` ((n_configs, 3): terminal points, or the same less any per-group constant)."""
+    labels = np.asarray(term.labels)
+    centred = np.empty_like(points)
+    for label in np.unique(labels):
+        own = labels == label
+        centred[own] = points[own] - np.median(points[own], axis=0)
+    return np.linalg.norm(centred, axis=1)
