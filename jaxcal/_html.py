@@ -851,6 +851,24 @@ def _robust_section(report: dict) -> str:
             "<th class='num'>configuration</th><th class='num'>weight</th></tr></thead>"
             f"<tbody>{rows}</tbody></table>"
         )
+    rejected = report.get("rejected")
+    if rejected:
+        rows = "".join(
+            f"<tr>{_num_td(d.get('term'))}{_num_td(d.get('configuration'))}"
+            f"{_num_td(d.get('label'))}{_num_td(d.get('size'), _fmt(d.get('size'), 4))}"
+            f"{_num_td(d.get('median'), _fmt(d.get('median'), 4))}</tr>"
+            for d in rejected
+            if isinstance(d, dict)
+        )
+        parts.append(
+            f"<p class='warnline'>{len(rejected)} configuration(s) rejected as gross outliers "
+            "(residual above 8 x the median of their data; left out of the fit): check those "
+            "rows, or calibrate with <code>--outliers keep</code>.</p>"
+            "<table class='data'><thead><tr><th class='num'>term</th>"
+            "<th class='num'>configuration</th><th class='num'>point / plane</th>"
+            "<th class='num'>residual (m)</th><th class='num'>median (m)</th></tr></thead>"
+            f"<tbody>{rows}</tbody></table>"
+        )
     flagged = report.get("flagged")
     if flagged is None:
         parts.append(_not_in_report("Flagged parameters"))

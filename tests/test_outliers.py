@@ -148,8 +148,10 @@ def test_cli_reports_rejected_rows_and_keeps_them_on_request(puma, points, tmp_p
     code, out, err = cli(
         "calibrate", robot, path, "--method", "point", "--distance", known,
         "--out", tmp_path / "cal.toml", "--report", tmp_path / "cal.json",
+        "--html", tmp_path / "cal.html",
     )  # fmt: skip
     assert code == 0, err
+    assert "2 configuration(s) rejected as gross outliers" in (tmp_path / "cal.html").read_text()
     line = next(x for x in out.splitlines() if "gross outlier" in x)
     assert "configuration(s) 6 (id " in line and "--outliers keep" in line
     report = json.loads((tmp_path / "cal.json").read_text())
