@@ -211,12 +211,12 @@ def holdout_units(term: Term) -> np.ndarray:
     return units.reshape(-1)
 
 
-def split_holdout(terms, fraction: float, rng: np.random.Generator):
-    """Split each term into (training, held-out) parts: a random ``fraction`` of its units
-    (configurations, or point groups) held out. Returns (train terms, held terms)."""
+def holdout_rows(terms, fraction: float, rng: np.random.Generator):
+    """Per term, (training rows, held-out rows): indices of its configurations, a random
+    ``fraction`` of its units (configurations, or point groups) held out."""
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"--holdout {fraction}: give a fraction between 0 and 1 (e.g. 0.2)")
-    train, held = [], []
+    out = []
     for term in terms:
         units = holdout_units(term)
         unique = np.unique(units)
@@ -230,6 +230,14 @@ def split_holdout(terms, fraction: float, rng: np.random.Generator):
             )
         chosen = rng.choice(unique, size=n_held, replace=False)
         mask = np.isin(units, chosen)
-        train.append(term.subset(np.flatnonzero(~mask)))
-        held.append(term.subset(np.flatnonzero(mask)))
+        out.append((np.flatnonzero(~mask), np.flatnonzero(mask)))
+    return out
+
+
+def split_holdout(terms, fraction: float, rng: np.random.Generator):
+    """Split each term into (training, held-out) parts (`holdout_rows`). Returns (train
+    terms, held terms)."""
+    rows = holdout_rows(terms, fraction, rng)
+    train = [term.subset(kept) for term, (kept, _) in zip(terms, rows, strict=True)]
+    held = [term.subset(out) for term, (_, out) in zip(terms, rows, strict=True)]
     return train, held

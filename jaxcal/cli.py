@@ -263,7 +263,7 @@ def cmd_calibrate(args) -> int:
     from ._files import json_safe
     from ._robot_io import load_robot, save_robot
     from ._solvers import SolverOptions
-    from ._validate import split_holdout, validate
+    from ._validate import holdout_rows, validate
 
     check_seed(args.seed)
     positive(args.weight, "--weight")
@@ -283,9 +283,14 @@ def cmd_calibrate(args) -> int:
     sources = [(args.method, args.data, args.weight)] + extras
     terms = _load_terms(args, robot, sources, context)
     held = None
+    # Per term, the data file's row of each configuration fitted (for naming outliers).
+    fitted_rows = [np.arange(t.n_configs) for t in terms]
     if args.holdout is not None:
         rng = np.random.default_rng(args.seed)
-        terms, held = split_holdout(terms, args.holdout, rng)
+        splits = holdout_rows(terms, args.holdout, rng)
+        fitted_rows = [kept for kept, _ in splits]
+        held = [t.subset(out) for t, (_, out) in zip(terms, splits, strict=True)]
+        terms = [t.subset(kept) for t, (kept, _) in zip(terms, splits, strict=True)]
     options = SolverOptions(max_iterations=args.max_iterations)
     result = calibrate(
         robot,
@@ -306,6 +311,9 @@ def cmd_calibrate(args) -> int:
     )
     method_label = "+".join([args.method] + [e[0] for e in extras])
     report = result.report(method_label)
+    for entry in report["rejected"]:
+        entry["file"] = str(sources[entry["term"]][1])
+        entry["row"] = int(fitted_rows[entry["term"]][entry["configuration"]])
     if held is not None:
         unknowns, _ = result.problem.split(result.x)
         check = validate(result.robot, held, unknowns=[np.asarray(u) for u in unknowns])
@@ -419,27 +427,28 @@ def _print_calibration(result, report) -> None:
 
 
 def _rejected_line(rejected: list[dict]) -> str:
-    """One line on the rejected gross outliers: where they are, how far off, the fix."""
-    by_term: dict[int, list[dict]] = {}
+    """One line on the rejected gross outliers: which rows of which file, how far off, the
+    fix."""
+    by_file: dict[str, list[dict]] = {}
     for entry in rejected:
-        by_term.setdefault(entry["term"], []).append(entry)
+        by_file.setdefault(entry["file"], []).append(entry)
     parts = []
-    for t, entries in by_term.items():
+    for path, entries in by_file.items():
         rows = ", ".join(
-            str(e["configuration"]) + (f" (id {e['label']})" if e["label"] is not None else "")
+            str(e["row"]) + (f" (id {e['label']})" if e["label"] is not None else "")
             for e in entries[:12]
         )
         more = f" and {len(entries) - 12} more" if len(entries) > 12 else ""
         sizes = [e["size"] for e in entries]
         parts.append(
-            f"data set {t}: configuration(s) {rows}{more} at {min(sizes):.3g}-{max(sizes):.3g} "
+            f"{path} data rows {rows}{more}, {min(sizes):.3g}-{max(sizes):.3g} m off "
             f"(median {entries[0]['median']:.3g})"
         )
     return (
         f"{len(rejected)} gross outlier(s) left out of the fit (residual above 8 x the "
-        f"median; configurations counted from 0 among the rows fitted): {'; '.join(parts)}. "
-        "Check those rows (a point or plane id mislabeled, a bad reading), or pass "
-        "--outliers keep to fit them"
+        f"median; data rows counted from 0 after the header): {'; '.join(parts)}. Check those "
+        "rows (a point or plane id mislabeled, a bad reading), or pass --outliers keep to "
+        "fit them"
     )
 
 

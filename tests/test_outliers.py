@@ -153,9 +153,18 @@ def test_cli_reports_rejected_rows_and_keeps_them_on_request(puma, points, tmp_p
     assert code == 0, err
     assert "2 configuration(s) rejected as gross outliers" in (tmp_path / "cal.html").read_text()
     line = next(x for x in out.splitlines() if "gross outlier" in x)
-    assert "configuration(s) 6 (id " in line and "--outliers keep" in line
+    assert f"{path} data rows 6 (id " in line and "--outliers keep" in line
     report = json.loads((tmp_path / "cal.json").read_text())
-    assert [r["configuration"] for r in report["rejected"]] == [6, 7]
+    assert [r["row"] for r in report["rejected"]] == [6, 7]
+    assert all(r["file"] == str(path) for r in report["rejected"])
+    # With a hold-out the fitted rows are a subset: the report still names the file's rows.
+    code, out, err = cli(
+        "calibrate", robot, path, "--method", "point", "--distance", known,
+        "--out", tmp_path / "held.toml", "--report", tmp_path / "held.json", "--holdout", "0.2",
+    )  # fmt: skip
+    assert code == 0, err
+    held = json.loads((tmp_path / "held.json").read_text())["rejected"]
+    assert held and {r["row"] for r in held} <= {6, 7}
     code, out, err = cli(
         "calibrate", robot, path, "--method", "point", "--distance", known,
         "--out", tmp_path / "keep.toml", "--report", tmp_path / "keep.json", "--outliers", "keep",
