@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import fnmatch
 import math
+import re
 from functools import partial
 
 import jax
@@ -1193,6 +1194,18 @@ def _calibrate_robot(
                 "(Plausibility(enabled=False)) to accept it; otherwise give a nominal robot "
                 "closer to the real one, a prior (--prior), or data of another kind"
             )
+        elif _registration_only(implausible, problem, condition):
+            # An external sensor pins the robot down, and only the parameters placing it in
+            # the sensor's frame moved this far: the file's registration is off, not the arm.
+            names_moved = ", ".join(e["name"] for e in implausible)
+            message = (
+                f"implausible: the estimate moves {listed}{more} from nominal, parameters "
+                "that place the robot in the measurement frame (the base frame and joint 1), "
+                f"with a well-conditioned fit (condition {condition:.3g}): the robot file's "
+                "registration to the sensor frame is likely that far off. Correct its [base] "
+                f"(or give those parameters their own prior, --prior {implausible[0]['name']}="
+                f"... for {names_moved}), or rerun with --plausible off to accept it"
+            )
         else:
             message = (
                 f"implausible: the estimate moves {listed}{more} from nominal: the data do "
@@ -1235,6 +1248,26 @@ def _calibrate_robot(
         strategy="robust" if robust else "plain",
         search=search,
         moved_non_identifiable=moved,
+    )
+
+
+# Parameters that place the robot in the frame of its measurements (INTERFACE.md section 7's
+# base frame, and joint 1's axis relative to it): with an external sensor they are the
+# registration of the robot to the sensor, not the arm's geometry.
+_PLACEMENT = re.compile(r"^(base\.\w+|(alpha|d|theta|r|beta)[01])$")
+# A fit this well conditioned or better is not a degenerate valley (condition numbers of the
+# scaled W; the IRB 120 position data: 56).
+_WELL_CONDITIONED = 1e4
+
+
+def _registration_only(implausible, problem: Problem, condition: float) -> bool:
+    """Whether an implausible verdict is about the registration alone: every term is an
+    external sensor's (position, pose), the fit is well conditioned, and every parameter
+    beyond its bound places the robot in the sensor frame."""
+    return (
+        all(t.method in ("position", "pose") for t in problem.terms)
+        and condition <= _WELL_CONDITIONED
+        and all(_PLACEMENT.match(e["name"]) for e in implausible)
     )
 
 

@@ -672,3 +672,30 @@ def test_measured_panda_without_the_known_distance_keeps_its_scale():
     held = jaxcal.validate(result.robot, term("right.csv", sockets))
     assert abs(held["point_distances"][0]["distance"] - 0.05) < 2e-3
     assert held["mean"] < 1.5e-3
+
+
+def test_an_off_registration_is_named_as_such_and_a_prior_on_it_accepts_it(puma):
+    """An external sensor measures the arm well, but the robot file places it 8 cm / 0.15 rad
+    away from where it stands in the sensor frame: the calibration is right and ends
+    implausible (the contract's bounds hold for every parameter), with a message that names
+    the registration, not a degenerate valley; a prior on those parameters accepts it."""
+    rng = np.random.default_rng(21)
+    index = puma.structure.index
+    values = np.asarray(perturb(puma, ErrorScale(5e-4, 5e-4), rng).params).copy()
+    values[index["d1"]] += 0.08
+    values[index["theta0"]] += 0.15
+    real = puma.with_params(values)
+    data, _ = simulate_data(real, puma, "position", 60, rng, Noise(sensor=1e-5))
+    term = jaxcal.position_term(puma, data.joints, data.targets)
+    result = jaxcal.calibrate(puma, term)
+    assert result.status == "implausible"
+    assert {e["name"] for e in result.implausible} == {"d1", "theta0"}
+    assert "registration" in result.message and "degenerate valley" not in result.message
+    accepted = jaxcal.calibrate(puma, term, prior={"d1": 0.1, "theta0": 0.3})
+    assert accepted.status == "converged", accepted.message
+    q = rng.uniform(-1.0, 1.0, (50, 6))
+    error = np.linalg.norm(
+        np.asarray(jaxcal.terminal_point(accepted.robot, q))
+        - np.asarray(jaxcal.terminal_point(real, q)), axis=1,
+    )  # fmt: skip
+    assert error.max() < 1e-4
