@@ -609,6 +609,34 @@ def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[n
     return masks
 
 
+def _without(weights, masks) -> list[np.ndarray]:
+    """The weights with the masked configurations' set to 0 (rejected outliers)."""
+    return [np.where(o, 0.0, w) for o, w in zip(masks, weights, strict=True)]
+
+
+def _rows_of(masks, problem: Problem) -> int:
+    """How many data rows the masked configurations carry."""
+    return sum(
+        int(np.count_nonzero(o)) * t.rows_per_config
+        for o, t in zip(masks, problem.terms, strict=True)
+    )
+
+
+def _rejected_entries(problem: Problem, masks, sizes, medians) -> list[dict]:
+    """The report's ``rejected``: term, configuration, its point or plane id, size, median."""
+    out = []
+    for t, (term, mask) in enumerate(zip(problem.terms, masks, strict=True)):
+        labels = np.asarray(term.labels)
+        grouped = term.method in (PLANE, "point")  # rows grouped by a plane or point id
+        for row in np.flatnonzero(mask):
+            label = int(term.label_ids[int(labels[row])]) if grouped else None
+            out.append(
+                {"term": t, "configuration": int(row), "label": label,
+                 "size": float(sizes[t][row]), "median": medians[t]}
+            )  # fmt: skip
+    return out
+
+
 def _scaled(problem: Problem, weights, factor: float) -> Problem:
     return problem.with_terms(
         t.with_weight(np.asarray(w) * factor) for t, w in zip(problem.terms, weights, strict=True)
@@ -948,12 +976,14 @@ def _calibrate_robot(
     base_weights = [np.asarray(t.weight) for t in problem.terms]
     data0 = np.asarray(_data_rows(problem, x0))
     rms_before = float(np.sqrt(np.mean(data0**2)))
+    own_weights, m_all, dof_all = base_weights, m, dof
     screened = [np.zeros(t.n_configs, dtype=bool) for t in problem.terms]
     if outliers == "reject":
         # Point data are screened at the start too: a row recorded under another point's id
         # can drag the first fit into a valley where nothing looks like an outlier.
         screened = _screened_points(problem, data0, base_weights)
-        base_weights = [np.where(o, 0.0, w) for o, w in zip(screened, base_weights, strict=True)]
+        base_weights = _without(own_weights, screened)
+        m, dof = m_all - _rows_of(screened, problem), dof_all - _rows_of(screened, problem)
 
     if prior_kept:
         center, inv_sigma, mask = prior_vectors(names, prior_kept, np.asarray(x0))
@@ -1040,13 +1070,8 @@ def _calibrate_robot(
     if outliers == "reject":
         # Gross outliers go before the robust weights and the covariance read the residuals
         # (and after the noise estimate, which weighs the data against a prior: before it the
-        # prior holds the robot at nominal): reject, refit from the fit, and repeat until the
-        # set is stable (a rejected configuration comes back when a new fit explains it).
-        own_weights = [np.asarray(t.weight) for t in problem.terms]
-        m_all, dof_all = m, dof
-        lost = sum(int(np.count_nonzero(o)) * t.rows_per_config
-                   for o, t in zip(screened, problem.terms, strict=True))  # fmt: skip
-        m, dof = m_all - lost, dof_all - lost
+        # prior holds the robot at nominal): reject, refit from the start, and repeat until
+        # the set is stable (a rejected configuration comes back when a new fit explains it).
         start_scale = 1.0 / noise if noise is not None else 1.0
         out = screened
         for _ in range(_OUTLIER_ROUNDS):
@@ -1054,18 +1079,14 @@ def _calibrate_robot(
             # Sizes against the points the fit used (rejected rows do not pull them); built
             # like the result's problem (its prior too, which sizes do not read) so that the
             # report's residuals reuse this compiled program.
-            fitted = _scaled(
-                problem, [np.where(o, 0.0, w) for o, w in zip(out, own_weights, strict=True)], 1.0
-            ).with_prior(prior_rows)
+            fitted = _scaled(problem, _without(own_weights, out), 1.0).with_prior(prior_rows)
             sizes = _configuration_sizes(fitted, x_now)
             new, medians = gross_outliers(problem.terms, sizes, [~o for o in out])
             if all(np.array_equal(a, c) for a, c in zip(new, out, strict=True)):
                 break
             out = new
-            base_weights = [np.where(o, 0.0, w) for o, w in zip(out, own_weights, strict=True)]
-            lost = sum(int(np.count_nonzero(o)) * t.rows_per_config
-                       for o, t in zip(out, problem.terms, strict=True))  # fmt: skip
-            m, dof = m_all - lost, dof_all - lost
+            base_weights = _without(own_weights, out)
+            m, dof = m_all - _rows_of(out, problem), dof_all - _rows_of(out, problem)
             # From the start again, not from the fit: the outliers bent it, and the bent robot
             # can be a local minimum of the other rows (measured on a Panda with six rows of
             # one socket recorded as the other's: from the fit, 3.8 mm RMS; from the start,
@@ -1081,17 +1102,7 @@ def _calibrate_robot(
                 row_scale, solution, rounds = empirical_bayes(solution)
                 iterations += rounds
             solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
-        for t_index, (o, size, median) in enumerate(zip(out, sizes, medians, strict=True)):
-            for row in np.flatnonzero(o):
-                rejected.append({
-                    "term": t_index,
-                    "configuration": int(row),
-                    "label": int(problem.terms[t_index].label_ids[
-                        int(np.asarray(problem.terms[t_index].labels)[row])])
-                    if problem.terms[t_index].method in (PLANE, "point", "distance") else None,
-                    "size": float(size[row]),
-                    "median": median,
-                })  # fmt: skip
+        rejected = _rejected_entries(problem, out, sizes, medians)
 
     downweighted = []
     robust_weights = None
