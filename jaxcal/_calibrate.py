@@ -31,7 +31,7 @@ from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_p
 from ._measurements import PLANE, Term, configuration_sizes
 from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._observation import analysis_jacobian
-from ._outliers import OUTLIER_POLICIES, gross_outliers, sizes_about_medians
+from ._outliers import OUTLIER_POLICIES, TRIAL_RATIO, gross_outliers, sizes_about_medians
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
 from ._robot import (
@@ -609,6 +609,30 @@ def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[n
     return masks
 
 
+def _deletion_factors(problem: Problem, solution) -> list[np.ndarray]:
+    """Per term, each configuration's factor from its residual to its deletion residual (the
+    residual of a fit without it), linearised: 1 / (1 - h), h the largest eigenvalue of the
+    configuration's block of the hat matrix J (J^T J)^-1 J^T of the solve's weighted rows
+    (prior rows included), plus 1 / n for a point method's configuration (its group's mean,
+    eliminated in closed form, is fitted to it too, over n configurations). h is capped at
+    0.9: a configuration that alone determines a parameter cannot be tested. A configuration
+    of weight 0 has h = 0 (the fit does not see it)."""
+    q, _ = np.linalg.qr(np.asarray(solution.jacobian))
+    out, cursor = [], 0
+    for term in problem.terms:
+        k = term.rows_per_config
+        block = q[cursor : cursor + term.n_configs * k].reshape(term.n_configs, k, -1)
+        cursor += term.n_rows
+        h = np.linalg.eigvalsh(block @ np.swapaxes(block, 1, 2))[:, -1]
+        if term.method == "point":
+            labels = np.asarray(term.labels)
+            counted = np.asarray(term.weight) > 0
+            sizes = np.bincount(labels, weights=counted, minlength=term.n_labels)
+            h = h + np.where(counted, 1.0 / np.maximum(sizes[labels], 1.0), 0.0)
+        out.append(1.0 / (1.0 - np.minimum(h, 0.9)))
+    return out
+
+
 def _without(weights, masks) -> list[np.ndarray]:
     """The weights with the masked configurations' set to 0 (rejected outliers)."""
     return [np.where(o, 0.0, w) for o, w in zip(masks, weights, strict=True)]
@@ -622,17 +646,20 @@ def _rows_of(masks, problem: Problem) -> int:
     )
 
 
-def _rejected_entries(problem: Problem, masks, sizes, medians) -> list[dict]:
-    """The report's ``rejected``: term, configuration, its point or plane id, size, median."""
+def _rejected_entries(problem: Problem, masks, sizes) -> list[dict]:
+    """The report's ``rejected``: term, configuration, its point or plane id, its residual
+    size at the final fit, and the median size of the configurations kept."""
     out = []
     for t, (term, mask) in enumerate(zip(problem.terms, masks, strict=True)):
         labels = np.asarray(term.labels)
         grouped = term.method in (PLANE, "point")  # rows grouped by a plane or point id
+        kept_sizes = sizes[t][~mask & (np.asarray(term.weight) > 0)]
+        median = float(np.median(kept_sizes)) if kept_sizes.size else 0.0
         for row in np.flatnonzero(mask):
             label = int(term.label_ids[int(labels[row])]) if grouped else None
             out.append(
                 {"term": t, "configuration": int(row), "label": label,
-                 "size": float(sizes[t][row]), "median": medians[t]}
+                 "size": float(sizes[t][row]), "median": median}
             )  # fmt: skip
     return out
 
@@ -768,13 +795,15 @@ def calibrate(
             with restarts, a change of representative back to the base set, a polish); the
             plain solve elsewhere. ``"plain"``: Levenberg-Marquardt / Gauss-Newton over the
             base set from the nominal robot, nothing else.
-        outliers: ``"reject"`` (default): after the fit, configurations whose residual
-            exceeds 8 x the median of their term's (OUTLIER_RATIO: a mislabeled point, a
-            misread touch; Gaussian noise never gets there) are rejected and the fit redone,
-            until the set is stable; at most 10% of a term's configurations, each point /
-            plane keeping 3 of its own (more is a misfit, and nothing goes). The result's
-            ``rejected`` lists them; every later step (noise estimate, robust loss,
-            covariance, ``rms_after``) uses the rest. ``"keep"``: every row counts.
+        outliers: ``"reject"`` (default): after the fit, configurations whose deletion
+            residual exceeds 8 x the median of their term's (`_outliers`: a mislabeled point,
+            a misread touch; Gaussian noise never gets there) are rejected and the fit redone
+            from the start, until the set is stable; those beyond 4 x go on trial (rejected
+            if, refitted without them, they stand beyond 8 x); point data are screened at the
+            start too. At most 10% of a term's configurations, each point / plane keeping 3
+            of its own (more is a misfit, and nothing goes). The result's ``rejected`` lists
+            them; every later step (noise estimate, robust loss, covariance, ``rms_after``)
+            uses the rest. ``"keep"``: every row counts.
     Raises:
         ValueError: for an unknown solver or loss, bad patterns, too few measurements for the
             unknowns, or weak data.
@@ -1073,36 +1102,71 @@ def _calibrate_robot(
         # prior holds the robot at nominal): reject, refit from the start, and repeat until
         # the set is stable (a rejected configuration comes back when a new fit explains it).
         start_scale = 1.0 / noise if noise is not None else 1.0
+
+        def refit(mask):
+            """The fit without the masked configurations, from the start, not from the fit:
+            the outliers bent it, and the bent robot can be a local minimum of the other
+            rows (measured on a Panda with six rows of one socket recorded as the other's:
+            from the fit, 3.8 mm RMS; from the start, 0.2 mm); with a prior, the noise
+            estimated again without them (their share of it weighs the prior too much)."""
+            nonlocal base_weights, m, dof, row_scale, iterations
+            base_weights = _without(own_weights, mask)
+            m, dof = m_all - _rows_of(mask, problem), dof_all - _rows_of(mask, problem)
+            start = _scaled(problem, base_weights, start_scale).with_prior(prior_rows)
+            fit = solve_jit(start.restrict(kept, x_ref), options, solver, x_ref[jnp.asarray(kept)])
+            iterations += int(fit.iterations)
+            row_scale = start_scale
+            if prior_kept and noise is None:
+                row_scale, fit, rounds = empirical_bayes(fit)
+                iterations += rounds
+            return fit, _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
+
+        def measure(mask, fit, fit_problem):
+            """Per term the configurations' sizes at the fit (against the points it used:
+            rejected rows do not pull them), and the sizes tested: the deletion residuals
+            (`_deletion_factors`), so that an outlier the fit bent towards cannot hide."""
+            x_now = jnp.asarray(x_ref).at[jnp.asarray(kept)].set(fit.x)
+            # Built like the result's problem (its prior too, which sizes do not read): the
+            # report's residuals reuse this compiled program.
+            fitted = _scaled(problem, _without(own_weights, mask), 1.0).with_prior(prior_rows)
+            sizes = _configuration_sizes(fitted, x_now)
+            factors = _deletion_factors(fit_problem, fit)
+            return sizes, [a * f for a, f in zip(sizes, factors, strict=True)]
+
+        def same(a, b):
+            return all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
         out = screened
         for _ in range(_OUTLIER_ROUNDS):
-            x_now = jnp.asarray(x_ref).at[jnp.asarray(kept)].set(solution.x)
-            # Sizes against the points the fit used (rejected rows do not pull them); built
-            # like the result's problem (its prior too, which sizes do not read) so that the
-            # report's residuals reuse this compiled program.
-            fitted = _scaled(problem, _without(own_weights, out), 1.0).with_prior(prior_rows)
-            sizes = _configuration_sizes(fitted, x_now)
-            new, medians = gross_outliers(problem.terms, sizes, [~o for o in out])
-            if all(np.array_equal(a, c) for a, c in zip(new, out, strict=True)):
-                break
-            out = new
-            base_weights = _without(own_weights, out)
-            m, dof = m_all - _rows_of(out, problem), dof_all - _rows_of(out, problem)
-            # From the start again, not from the fit: the outliers bent it, and the bent robot
-            # can be a local minimum of the other rows (measured on a Panda with six rows of
-            # one socket recorded as the other's: from the fit, 3.8 mm RMS; from the start,
-            # 0.2 mm).
-            refit = _scaled(problem, base_weights, start_scale).with_prior(prior_rows)
-            solution = solve_jit(
-                refit.restrict(kept, x_ref), options, solver, x_ref[jnp.asarray(kept)]
+            _, tested = measure(out, solution, solved)
+            new, _ = gross_outliers(problem.terms, tested, [~o for o in out])
+            if not same(new, out):
+                out = new
+                solution, solved = refit(out)
+                continue
+            # Nothing beyond the bound: the configurations beyond TRIAL_RATIO x the median go
+            # on trial, and only if, fitted without them, they stand beyond the bound (a few
+            # outliers among few configurations bend the fit enough to hide below it).
+            trial_set, _ = gross_outliers(
+                problem.terms, tested, [~o for o in out], ratio=TRIAL_RATIO
             )
-            iterations += int(solution.iterations)
-            if prior_kept and noise is None:
-                # The noise estimate again without them (their share of it weighs the prior
-                # too much against the data).
-                row_scale, solution, rounds = empirical_bayes(solution)
-                iterations += rounds
-            solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
-        rejected = _rejected_entries(problem, out, sizes, medians)
+            trial_set = [c | o for c, o in zip(trial_set, out, strict=True)]
+            if same(trial_set, out):
+                break
+            saved = (solution, solved, base_weights, m, dof, row_scale)
+            trial, trial_solved = refit(trial_set)
+            _, trial_tested = measure(trial_set, trial, trial_solved)
+            confirmed, _ = gross_outliers(problem.terms, trial_tested, [~c for c in trial_set])
+            if same(confirmed, trial_set):
+                out, solution, solved = trial_set, trial, trial_solved
+                continue
+            solution, solved, base_weights, m, dof, row_scale = saved
+            if not any(np.any(c & ~o) for c, o in zip(confirmed, out, strict=True)):
+                break
+            out = [c | o for c, o in zip(confirmed, out, strict=True)]
+            solution, solved = refit(out)
+        sizes, _ = measure(out, solution, solved)
+        rejected = _rejected_entries(problem, out, sizes)
 
     downweighted = []
     robust_weights = None

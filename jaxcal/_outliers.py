@@ -23,18 +23,21 @@ OUTLIER_RATIO = 8.0
 OUTLIER_FLOOR = 1e-6
 OUTLIER_MAX_SHARE = 0.1
 OUTLIER_LABEL_KEEP = 3
+# Configurations beyond TRIAL_RATIO x the median go on trial: refitted without them, they are
+# outliers if they then stand beyond OUTLIER_RATIO x the new median (`_calibrate`).
+TRIAL_RATIO = 4.0
 
 
-def gross_outliers(terms, sizes, kept_masks):
-    """Per term, a mask of its gross outliers among its configurations' ``sizes``, the median
-    taken over ``kept_masks`` (and configurations of positive weight); and per term that
-    median."""
+def gross_outliers(terms, sizes, kept_masks, ratio: float = OUTLIER_RATIO):
+    """Per term, a mask of its gross outliers among its configurations' ``sizes`` (beyond
+    ``ratio`` x the median taken over ``kept_masks`` and configurations of positive weight);
+    and per term that median."""
     masks, medians = [], []
     for term, size, keep in zip(terms, sizes, kept_masks, strict=True):
         weighted = np.asarray(term.weight) > 0
         counted = keep & weighted
         median = float(np.median(size[counted])) if counted.any() else 0.0
-        out = weighted & (size > max(OUTLIER_RATIO * median, OUTLIER_FLOOR))
+        out = weighted & (size > max(ratio * median, OUTLIER_FLOOR))
         labels = np.asarray(term.labels)
         for label in np.unique(labels):
             own = labels == label

@@ -289,6 +289,7 @@ def cmd_calibrate(args) -> int:
         rng = np.random.default_rng(args.seed)
         splits = holdout_rows(terms, args.holdout, rng)
         fitted_rows = [kept for kept, _ in splits]
+        held_rows = [out for _, out in splits]
         held = [t.subset(out) for t, (_, out) in zip(terms, splits, strict=True)]
         terms = [t.subset(kept) for t, (kept, _) in zip(terms, splits, strict=True)]
     options = SolverOptions(max_iterations=args.max_iterations)
@@ -329,6 +330,16 @@ def cmd_calibrate(args) -> int:
             "max": check["max"],
             "nominal_mean": before["mean"],
             "nominal_rms": before["rms"],
+            # Held-out rows the calibrated robot misses grossly (`validate`'s outliers): still
+            # counted above, named so that a mislabeled row is not read as a bad calibration.
+            "outliers": [
+                {
+                    "file": str(sources[o["term"]][1]),
+                    "row": int(held_rows[o["term"]][o["configuration"]]),
+                    "size": o["size"],
+                }
+                for o in check["outliers"]
+            ],  # fmt: skip
         }
     report["robot"] = str(args.robot)
     report["data"] = [str(p) for p in inputs[1:]]
@@ -372,6 +383,12 @@ def _print_calibration(result, report) -> None:
             f"{h['mean']:.6g}, rms {h['nominal_rms']:.6g} -> {h['rms']:.6g}, "
             f"max {h['max']:.6g}"
         )
+        if h.get("outliers"):
+            rows = ", ".join(f"{o['file']} data row {o['row']}" for o in h["outliers"][:12])
+            print(
+                f"warning: {len(h['outliers'])} held-out configuration(s) are gross outliers "
+                f"of the calibrated robot ({rows}), counted in the figures above: check them"
+            )
     has_prior = any("prior_std" in e for e in report["identified"].values())
     header = f"{'parameter':>14} {'nominal':>14} {'estimate':>14} {'std':>11} {'std %':>8}"
     print(header + (f" {'prior':>10} {'data':>5}" if has_prior else ""))

@@ -213,3 +213,32 @@ def test_a_measured_mislabeled_stretch_is_rejected():
     assert own["point_distances"][0]["distance"] < 0.045
     kept = jaxcal.calibrate(robot, term("left.csv"), prior=prior, outliers="keep")
     assert jaxcal.validate(kept.robot, term("right.csv"))["mean"] > 3e-3
+
+
+def test_outliers_a_bent_fit_hides_are_found_on_trial(puma):
+    """Two of 36 position measurements 20 mm off (a reflector seen through a reflection):
+    with 27 parameters the least-squares fit bends towards them until they sit only ~7 x the
+    median (measured on the IRB 120 data so corrupted), below the bound; on trial (refitted
+    without them) they stand at 20 mm over a 10 um median and go. The fit then equals the fit
+    of the clean rows alone."""
+    rng = np.random.default_rng(12)
+    real = perturb(puma, ErrorScale(1e-3, 1e-3), rng)
+    data, _ = simulate_data(real, puma, "position", 36, rng, Noise(sensor=1e-5))
+    targets = data.targets.copy()
+    bad = np.array([3, 20])
+    targets[bad, 0] += 0.02
+    term = jaxcal.position_term(puma, data.joints, targets)
+    result = jaxcal.calibrate(puma, term)
+    assert [r["configuration"] for r in result.rejected] == bad.tolist()
+    assert all(abs(r["size"] - 0.02) < 1e-3 for r in result.rejected)
+    keep = np.setdiff1d(np.arange(36), bad)
+    alone = jaxcal.calibrate(
+        puma, jaxcal.position_term(puma, data.joints[keep], targets[keep]),
+        identifiability=result.identifiability,
+    )  # fmt: skip
+    np.testing.assert_allclose(result.robot.params, alone.robot.params, rtol=0, atol=1e-9)
+    kept = jaxcal.calibrate(puma, term, outliers="keep")
+    rows = kept.report("position")["residuals"]["after"]
+    others = np.delete(np.asarray(rows), bad)
+    # Kept, they are hidden below the bound by the fit they bend (the case the trial is for).
+    assert max(rows[i] for i in bad) < 8 * np.median(others)
