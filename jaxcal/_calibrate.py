@@ -798,7 +798,7 @@ def calibrate(
         outliers: ``"reject"`` (default): after the fit, configurations whose deletion
             residual exceeds 8 x the median of their term's (`_outliers`: a mislabeled point,
             a misread touch; Gaussian noise never gets there) are rejected and the fit redone
-            from the start, until the set is stable; those beyond 4 x go on trial (rejected
+            from the start, until the set is stable; those beyond 5 x go on trial (rejected
             if, refitted without them, they stand beyond 8 x); point data are screened at the
             start too. At most 10% of a term's configurations, each point / plane keeping 3
             of its own (more is a misfit, and nothing goes). The result's ``rejected`` lists

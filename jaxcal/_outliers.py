@@ -24,8 +24,11 @@ OUTLIER_FLOOR = 1e-6
 OUTLIER_MAX_SHARE = 0.1
 OUTLIER_LABEL_KEEP = 3
 # Configurations beyond TRIAL_RATIO x the median go on trial: refitted without them, they are
-# outliers if they then stand beyond OUTLIER_RATIO x the new median (`_calibrate`).
-TRIAL_RATIO = 4.0
+# outliers if they then stand beyond OUTLIER_RATIO x the new median (`_calibrate`). 5 x is
+# 3.4 sigma for a plane distance (a trial refit for one touch in 1,500 of Gaussian noise; at
+# 4 x, one in 150 and a wasted refit on most touch files); two position rows 20 mm off among
+# 36 IRB 120 configurations sit at 6.6-6.8 x after the fit they bend.
+TRIAL_RATIO = 5.0
 
 
 def gross_outliers(terms, sizes, kept_masks, ratio: float = OUTLIER_RATIO):
