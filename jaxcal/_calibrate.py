@@ -31,7 +31,14 @@ from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_p
 from ._measurements import PLANE, Term, configuration_sizes
 from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._observation import analysis_jacobian
-from ._outliers import OUTLIER_POLICIES, TRIAL_RATIO, gross_outliers, sizes_about_medians
+from ._outliers import (
+    OUTLIER_POLICIES,
+    TRIAL_RATIO,
+    configuration_size,
+    gross_outliers,
+    outliers_among_all,
+    sizes_about_medians,
+)
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
 from ._robot import (
@@ -583,11 +590,7 @@ def _configuration_sizes(problem: Problem, x) -> list[np.ndarray]:
     """Per term, each configuration's residual size at x, unweighted but measured against the
     points fitted with the term's weights (`configuration_sizes`; for pose data the position
     and orientation errors together, as their rows are)."""
-    sizes = []
-    for size, rotation in jax.device_get(_sizes(problem, x, x))[1]:
-        size = np.asarray(size)
-        sizes.append(size if rotation is None else np.hypot(size, np.asarray(rotation)))
-    return sizes
+    return [configuration_size(*parts) for parts in jax.device_get(_sizes(problem, x, x))[1]]
 
 
 def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[np.ndarray]:
@@ -604,8 +607,7 @@ def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[n
             continue
         block = block.reshape(term.n_configs, -1) / np.maximum(np.asarray(base), 1e-300)[:, None]
         sizes.append(sizes_about_medians(term, block))
-    everything = [np.ones(t.n_configs, dtype=bool) for t in problem.terms]
-    masks, _ = gross_outliers(problem.terms, sizes, everything)
+    masks, _ = outliers_among_all(problem.terms, sizes)
     return masks
 
 

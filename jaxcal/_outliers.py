@@ -53,6 +53,18 @@ def gross_outliers(terms, sizes, kept_masks, ratio: float = OUTLIER_RATIO):
     return masks, medians
 
 
+def configuration_size(size, rotation) -> np.ndarray:
+    """One size per configuration from `configuration_sizes`' parts: for pose data the
+    position and orientation errors together, as their rows are; otherwise the size."""
+    size = np.asarray(size)
+    return size if rotation is None else np.hypot(size, np.asarray(rotation))
+
+
+def outliers_among_all(terms, sizes):
+    """`gross_outliers` with every configuration counted in the median."""
+    return gross_outliers(terms, sizes, [np.ones(t.n_configs, dtype=bool) for t in terms])
+
+
 def sizes_about_medians(term, points: np.ndarray) -> np.ndarray:
     """Point data: each configuration's distance from its group's coordinate-wise median of
     ``points`` ((n_configs, 3): terminal points, or the same less any per-group constant)."""

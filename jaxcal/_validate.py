@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._measurements import PLANE, POINT, Term, _group_means, configuration_sizes, terminal_points
-from ._outliers import gross_outliers, sizes_about_medians
+from ._outliers import configuration_size, outliers_among_all, sizes_about_medians
 from ._planes import chart_unknown_names, chart_unknowns, tls_plane
 from ._problem import Problem, solve_base
 from ._robot import Robot
@@ -105,7 +105,7 @@ def validate(robot: Robot, terms, unknowns=None, method: str | None = None) -> d
         for pose the position part, with ``orientation_rms`` etc. in radians), ``sizes`` (per
         configuration), ``by_tool`` with several tools, ``point_distances`` (distance between
         the fitted points of each known pair), ``planes`` (the planes used), ``outliers``
-        (the configurations `calibrate` would reject as gross outliers, about each point's
+        (the configurations beyond the gross-outlier bound at this robot, about each point's
         median for point data: named, still counted in the figures), and ``fit_status`` when
         unknowns were fitted.
     """
@@ -157,20 +157,18 @@ def validate(robot: Robot, terms, unknowns=None, method: str | None = None) -> d
 
 
 def suspect_rows(robot: Robot, terms, sizes) -> list[dict]:
-    """The configurations `calibrate` would reject as gross outliers (`_outliers`), named, not
-    left out: the figures above count every row. Point data are measured about each group's
+    """The configurations beyond the gross-outlier bound at this robot (`_outliers`), named,
+    not left out: the figures above count every row. Point data are measured about each group's
     median (a mislabeled row drags the mean the figures use); other data by their sizes."""
-    measured = []
-    for term, (size, rotation) in zip(terms, sizes, strict=True):
-        if term.method == POINT:
-            points = terminal_points(robot.structure, robot.params, term)
-            measured.append(sizes_about_medians(term, np.stack(points, axis=1)))
-        elif rotation is not None:
-            measured.append(np.hypot(np.asarray(size), np.asarray(rotation)))
-        else:
-            measured.append(np.asarray(size))
-    everything = [np.ones(t.n_configs, dtype=bool) for t in terms]
-    masks, medians = gross_outliers(terms, measured, everything)
+    measured = [
+        sizes_about_medians(
+            term, np.stack(terminal_points(robot.structure, robot.params, term), axis=1)
+        )
+        if term.method == POINT
+        else configuration_size(*parts)
+        for term, parts in zip(terms, sizes, strict=True)
+    ]
+    masks, medians = outliers_among_all(terms, measured)
     return [
         {"term": t, "configuration": int(i), "size": float(measured[t][i]), "median": medians[t]}
         for t, mask in enumerate(masks)
