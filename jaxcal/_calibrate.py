@@ -42,6 +42,7 @@ from ._outliers import (
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
 from ._robot import (
+    TOOL_POINT,
     Robot,
     parameter_kind,
     point_form_jacobian,
@@ -695,6 +696,30 @@ def _tool_prior(robot: Robot, spec: PriorSpec, regular: Robot) -> PriorSpec:
     return dataclasses.replace(spec, per_parameter=kept)
 
 
+def _file_form_prior(robot: Robot, prior, regular: Robot):
+    """A prior for the file's tool form: per-parameter entries naming a frame tool's point
+    coordinates (x, y, z in frame n, the names a point-form calibration reports) become that
+    tool's lengths (d, r, and b where the tool has it; the largest of them), `_tool_prior`'s
+    inverse; the point form (`with_point_tools`) sees them as given."""
+    if isinstance(prior, dict):
+        prior = PriorSpec.from_table(prior)
+    if prior is None or regular is robot:
+        return prior
+    t = robot.n_joints + 1
+    per = dict(prior.per_parameter)
+    for tool in robot.structure.tools:
+        if tool.kind == TOOL_POINT:
+            continue
+        suffix = f".{tool.name}" if tool.name else ""
+        sigmas = [per.pop(f"{axis}{t}{suffix}") for axis in "xyz" if f"{axis}{t}{suffix}" in per]
+        if sigmas:
+            for kind in ("d", "r", "b"):
+                name = f"{kind}{t}{suffix}"
+                if kind in tool.parameter_kinds():
+                    per[name] = max([per.get(name, 0.0), *sigmas])
+    return dataclasses.replace(prior, per_parameter=per)
+
+
 def _polar_tool_floored(robot: Robot, identifiability: Identifiability) -> bool:
     """Whether a frame tool keeps alpha but drops d in the rank analysis: its terminal point
     sits at sqrt(d^2 + r^2 sin^2 alpha) from the flange axis, so with d held at nominal no
@@ -852,8 +877,9 @@ def calibrate(
         first = None
     else:
         first = _calibrate_robot(
-            robot, terms, identifiability=identifiability, prior=prior, **settings
-        )
+            robot, terms, identifiability=identifiability,
+            prior=_file_form_prior(robot, prior, regular), **settings,
+        )  # fmt: skip
         if not can_regularise or _reached_far(first):
             return first
         if first.status == "converged" and not _searched_in_vain(first):
@@ -1283,6 +1309,23 @@ def _calibrate_robot(
                 f"(or give those parameters their own prior, --prior {implausible[0]['name']}="
                 f"... for {names_moved}), or rerun with --plausible off to accept it"
             )
+        elif status_code == CONVERGED and _determined(implausible, std):
+            # The data, not a valley, put these parameters there: each sits many of its own
+            # standard deviations from nominal. The nominal file (or the prior) is wrong for
+            # them, or the fit is a wrong minimum; only the user can tell which.
+            wider = spec.merged(PriorSpec(per_parameter={
+                e["name"]: _one_digit_up(abs(e["change"])) for e in implausible
+            }))  # fmt: skip
+            stds = ", ".join(f"{e['name']} +-{std[e['name']]:.2g}" for e in implausible[:6])
+            message = (
+                f"implausible: the estimate moves {listed}{more} from nominal, and the data "
+                f"determine it there ({stds}, a converged fit): the real robot likely differs "
+                "from the nominal file in these parameters (another tool, a changed mounting, "
+                "a wrong nominal value). If so, correct the robot file, or give them a prior "
+                f"that admits the change (--prior {wider.text()}), or rerun with --plausible "
+                "off; if not, it is a wrong minimum: start from a nominal robot closer to the "
+                "real one or add data of another kind"
+            )
         else:
             message = (
                 f"implausible: the estimate moves {listed}{more} from nominal: the data do "
@@ -1335,6 +1378,26 @@ _PLACEMENT = re.compile(r"^(base\.\w+|(alpha|d|theta|r|beta)[01])$")
 # A fit this well conditioned or better is not a degenerate valley (condition numbers of the
 # scaled W; the IRB 120 position data: 56).
 _WELL_CONDITIONED = 1e4
+
+
+# A parameter this many of its standard deviations from nominal is where the data put it.
+_DETERMINED_RATIO = 10.0
+
+
+def _determined(implausible, std: dict[str, float]) -> bool:
+    """Whether every parameter beyond its bound is determined there by the data: its change
+    is at least _DETERMINED_RATIO of its standard deviations (posterior, with a prior). Along
+    a degenerate valley the deviations are as wide as the slide."""
+    return all(
+        e["name"] in std and abs(e["change"]) >= _DETERMINED_RATIO * std[e["name"]]
+        for e in implausible
+    )
+
+
+def _one_digit_up(value: float) -> float:
+    """``value`` rounded up to one significant digit (0.0355 -> 0.04)."""
+    scale = 10.0 ** math.floor(math.log10(value))
+    return math.ceil(value / scale * (1 - 1e-12)) * scale
 
 
 def _registration_only(implausible, problem: Problem, condition: float) -> bool:

@@ -142,6 +142,12 @@ class PriorSpec:
             per_parameter={**self.per_parameter, **other.per_parameter},
         )
 
+    def text(self) -> str:
+        """The spec as ``--prior`` takes it (`parse`'s inverse, to 3 significant digits)."""
+        items = [(k, getattr(self, k)) for k in PRIOR_CLASSES if getattr(self, k) is not None]
+        items += list(self.per_parameter.items())
+        return ",".join(f"{k}={v:.3g}" for k, v in items)
+
     def sigmas(self, structure: RobotStructure) -> dict[str, float]:
         """Robot parameter name -> sigma, for the parameters this spec covers."""
         names = structure.parameter_names

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import numpy_oracle as oracle
@@ -699,3 +700,36 @@ def test_an_off_registration_is_named_as_such_and_a_prior_on_it_accepts_it(puma)
         - np.asarray(jaxcal.terminal_point(real, q)), axis=1,
     )  # fmt: skip
     assert error.max() < 1e-4
+
+
+def test_a_tool_determined_far_from_nominal_is_named_and_the_suggested_prior_accepts_it(puma):
+    """A sensor between flange and ball makes the real tool 4 cm longer than the file's: the
+    point data (with a known distance) determine it to a fraction of a millimetre, so the
+    implausible verdict names a nominal that is wrong there, not a degenerate valley, and the
+    prior it suggests gives a converged calibration that predicts held-out points of the
+    real robot."""
+    rng = np.random.default_rng(23)
+    values = np.asarray(perturb(puma, ErrorScale(3e-4, 3e-4), rng).params).copy()
+    values[puma.structure.index["r7"]] += 0.04
+    real = puma.with_params(values)
+
+    def term_of(data):
+        points = [np.asarray(jaxcal.terminal_point(real, data.joints[data.ids == k])).mean(0)
+                  for k in (0, 1)]  # fmt: skip
+        length = float(np.linalg.norm(points[0] - points[1]))
+        return jaxcal.point_term(puma, data.joints, data.ids, distances={(0, 1): length})
+
+    train, _ = simulate_data(real, puma, "point", 60, rng, Noise(sensor=2e-5), group_size=30)
+    held, _ = simulate_data(real, puma, "point", 60, rng, Noise(sensor=2e-5), group_size=30)
+    prior = jaxcal.PriorSpec(length=1e-3, angle=1e-3)
+    result = jaxcal.calibrate(puma, term_of(train), prior=prior)
+    assert result.status == "implausible"
+    assert "determine it there" in result.message and "degenerate valley" not in result.message
+    moved = {e["name"] for e in result.implausible}
+    assert moved and all(name.endswith("7") for name in moved), moved
+    suggested = jaxcal.PriorSpec.parse(re.search(r"--prior (\S+)\)", result.message).group(1))
+    assert suggested.length == 1e-3 and suggested.angle == 1e-3
+    accepted = jaxcal.calibrate(puma, term_of(train), prior=suggested)
+    assert accepted.status == "converged", accepted.message
+    assert jaxcal.validate(puma, term_of(held))["mean"] > 0.01
+    assert jaxcal.validate(accepted.robot, term_of(held))["mean"] < 1e-4
