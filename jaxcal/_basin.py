@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._kinematics import _tool_point, terminal_xyz
-from ._measurements import PLANE, _plane_geometry, terminal_points
+from ._measurements import PLANE, _plane_geometry, plane_rows, terminal_points
 from ._methods import analysis_configs, synthetic_term
 from ._observation import analysis_jacobian
 from ._planes import chart_unknowns, tls_plane
@@ -257,6 +257,40 @@ def extent(problem: Problem, x, qr):
     return jnp.sqrt(total / count)
 
 
+def residuals_with_extent(problem: Problem, x, qr):
+    """(`Problem.residuals`, `extent`) at x, from one batched DGM over every term's
+    configurations and the readings qr (the same expressions). Why: the search
+    differentiates both, and one DGM under jacfwd instead of two took its compile from 5.1 to
+    3.9 s (QUICK_COMPILE, 276 touches of three planes, medians of 3 alternated runs; the whole
+    calibration 12.8 -> 11.4 s cold). Plane terms only (`applies`)."""
+    unknowns, params = problem.split(x)
+    structure = problem.structure
+    joints = jnp.concatenate([t.joints for t in problem.terms] + [qr])
+    tools = None
+    if structure.n_tools > 1:  # the readings qr carry the first tool, as in `extent`
+        tools = jnp.concatenate(
+            [t.tools for t in problem.terms]
+            + [jnp.zeros(qr.shape[0], problem.terms[0].tools.dtype)]
+        )
+    px, py, pz = terminal_xyz(structure, params, joints.T, tools)
+    m = joints.shape[0] - qr.shape[0]
+    rx, ry, rz = px[m:], py[m:], pz[m:]
+    rows, total, count, start = [], 0.0, 0, 0
+    for term, u in zip(problem.terms, unknowns, strict=True):
+        stop = start + term.n_configs
+        points = (px[start:stop], py[start:stop], pz[start:stop])
+        start = stop
+        normals, offsets = _plane_geometry(term, u, points)
+        rows.append((term.weight[:, None] * plane_rows(term, normals, offsets, points)).reshape(-1))
+        for p in range(term.n_labels):
+            d = normals[p, 0] * rx + normals[p, 1] * ry + normals[p, 2] * rz - offsets[p]
+            total = total + jnp.sum(d**2)
+            count += d.shape[0]
+    if problem.prior is not None and problem.prior.n_rows:
+        rows.append(problem.prior.rows(x))
+    return jnp.concatenate(rows), jnp.sqrt(total / count)
+
+
 def flatness(problem: Problem, x, qr):
     """The extent across the planes over the 3-D extent of the terminal point at readings qr:
     scale-free, about 0.5 for a real arm, near 0 for a robot folded flat onto its plane."""
@@ -347,8 +381,8 @@ def search(plan: RobustPlan, problem: Problem, x0, qr, options, key, unit=1.0):
 
     def normalised(y, args):
         prob, start = args
-        x = start + basis @ y
-        return prob.residuals(x) * (rho0 / extent(prob, x, qr))
+        rows, rho = residuals_with_extent(prob, start + basis @ y, qr)
+        return rows * (rho0 / rho)
 
     r_init = normalised(jnp.zeros(k), (problem, x0))
     m = r_init.shape[0]

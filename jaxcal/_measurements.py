@@ -393,6 +393,20 @@ def _frame_rows_jvp(structure, static_tools, orientation, primals, tangents):
     return primal, tangent
 
 
+def plane_rows(term: Term, normals, offsets, points) -> jax.Array:
+    """A plane term's residuals (eq. 10: the distance of each terminal point to its plane),
+    (n_configs, 1), unweighted, from its planes (`_plane_geometry`) and terminal points
+    (three (n_configs,) arrays)."""
+    px, py, pz = points
+    # Elementwise per plane (a gather of per-row normals is slow under jacfwd on CPU).
+    distance = 0.0
+    for p in range(term.n_labels):
+        n, d = normals[p], offsets[p]
+        on_p = n[0] * px + n[1] * py + n[2] * pz - d
+        distance = on_p if term.n_labels == 1 else jnp.where(term.labels == p, on_p, distance)
+    return jnp.broadcast_to(distance, px.shape)[:, None]
+
+
 def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> jax.Array:
     """Model minus measurement for one term, (n_configs, rows_per_config), unweighted; the
     point method's known distances are `pair_residual`."""
@@ -403,15 +417,8 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
         tools = _tools_arg(structure, term)
         return pose_rows(structure, params, term.joints.T, tools, term.targets)
     if term.method == PLANE:
-        px, py, pz = terminal_points(structure, params, term)
-        normals, offsets = _plane_geometry(term, unknowns, (px, py, pz))
-        # Elementwise per plane (a gather of per-row normals is slow under jacfwd on CPU).
-        distance = 0.0
-        for p in range(term.n_labels):
-            n, d = normals[p], offsets[p]
-            on_p = n[0] * px + n[1] * py + n[2] * pz - d
-            distance = on_p if term.n_labels == 1 else jnp.where(term.labels == p, on_p, distance)
-        return jnp.broadcast_to(distance, px.shape)[:, None]
+        points = terminal_points(structure, params, term)
+        return plane_rows(term, *_plane_geometry(term, unknowns, points), points)
     if term.method == POINT:
         tools = _tools_arg(structure, term)
         zeros = jnp.zeros((term.n_configs, 3), dtype=term.joints.dtype)
