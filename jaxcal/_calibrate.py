@@ -28,7 +28,7 @@ import numpy as np
 
 from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, robust_host
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
-from ._measurements import PLANE, Term, configuration_sizes
+from ._measurements import PLANE, POSE, Term
 from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._observation import analysis_jacobian
 from ._outliers import (
@@ -295,27 +295,37 @@ def _finish(problem: Problem, solution, x0: jax.Array, kept):
     return cov_unit, singular, np.asarray(x_final), np.asarray(rows)
 
 
+# Rejected configurations (weight 0) get this weight for their sizes (`_sizes`): the points
+# and planes fitted with the weights (w^2) then move by 1e-20 of their pull.
+_TINY_WEIGHT = 1e-10
+
+
 def _sizes(problem: Problem, x0, x1):
-    """`_sizes_at`, by the program compiled for the problem's size."""
-    return (_sizes_quick if _small(problem) else _sizes_optimised)(problem, x0, x1)
-
-
-def _sizes_at(problem: Problem, x0, x1):
-    """Per term, the configuration sizes (and pose orientation sizes) at x0 and at x1."""
+    """Per term, the configuration sizes (and pose orientation sizes) at x0 and at x1, as
+    `configuration_sizes` defines them (NumPy arrays): each configuration's weighted data rows
+    divided by its weight, from the rows program the calibration compiled anyway
+    (`_data_rows`). Why: a program of their own took 0.3-0.4 s to compile per calibration."""
+    safe = [np.where(np.asarray(t.weight) > 0, np.asarray(t.weight), _TINY_WEIGHT)
+            for t in problem.terms]  # fmt: skip
+    weighted = problem.with_prior(None).with_terms(
+        t.with_weight(w) for t, w in zip(problem.terms, safe, strict=True)
+    )
     out = []
     for x in (x0, x1):
-        unknowns, params = problem.split(x)
-        out.append(
-            [
-                configuration_sizes(problem.structure, params, u, term)
-                for term, u in zip(problem.terms, unknowns, strict=True)
-            ]
-        )
+        rows = np.asarray(_data_rows(weighted, jnp.asarray(x)))
+        per_term, start = [], 0
+        for term, w in zip(problem.terms, safe, strict=True):
+            width = term.rows_per_config
+            block = rows[start : start + term.n_configs * width].reshape(term.n_configs, width)
+            block = block / w[:, None]
+            start += term.n_rows  # the point method's known distances follow its rows
+            if term.method == POSE:
+                per_term.append((np.linalg.norm(block[:, :3], axis=1),
+                                 np.linalg.norm(block[:, 3:], axis=1)))  # fmt: skip
+            else:
+                per_term.append((np.linalg.norm(block, axis=1), None))
+        out.append(per_term)
     return out
-
-
-_sizes_optimised = jax.jit(_sizes_at)
-_sizes_quick = jax.jit(_sizes_at, compiler_options=QUICK_COMPILE)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -419,9 +429,7 @@ class CalibrationResult:
         out.update(before=[], after=[])
         orientation = {"orientation_before": [], "orientation_after": []}
         names = self.robot.structure.tool_names
-        before, after = jax.device_get(
-            _sizes(self.problem, jnp.asarray(self.x_initial), jnp.asarray(self.x))
-        )
+        before, after = _sizes(self.problem, self.x_initial, self.x)
         for t, term in enumerate(self.problem.terms):
             size0, rot0 = before[t]
             size1, rot1 = after[t]
@@ -591,7 +599,7 @@ def _configuration_sizes(problem: Problem, x) -> list[np.ndarray]:
     """Per term, each configuration's residual size at x, unweighted but measured against the
     points fitted with the term's weights (`configuration_sizes`; for pose data the position
     and orientation errors together, as their rows are)."""
-    return [configuration_size(*parts) for parts in jax.device_get(_sizes(problem, x, x))[1]]
+    return [configuration_size(*parts) for parts in _sizes(problem, x, x)[1]]
 
 
 def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[np.ndarray]:

@@ -242,3 +242,28 @@ def test_outliers_a_bent_fit_hides_are_found_on_trial(puma):
     others = np.delete(np.asarray(rows), bad)
     # Kept, they are hidden below the bound by the fit they bend (the case the trial is for).
     assert max(rows[i] for i in bad) < 8 * np.median(others)
+
+
+def test_configuration_sizes_of_a_point_term_with_rejected_rows_equal_numpy(puma, points):
+    """The sizes the report and the outlier rounds read (`_sizes`): each configuration's
+    distance to the mean of its point's *kept* configurations, rejected ones (weight 0)
+    included in the sizes but not in the means; a NumPy FK of the contract's products."""
+    import numpy_oracle as oracle
+
+    from jaxcal._calibrate import _sizes
+
+    joints, ids, _ = points
+    weight = np.full(len(ids), 2.0)
+    weight[[1, 7, 20]] = 0.0
+    term = jaxcal.point_term(puma, joints, ids).with_weight(weight)
+    problem = jaxcal.Problem(puma.structure, (term,))
+    x = problem.initial_vector(puma)
+    (sizes, orientation), = _sizes(problem, x, x)[1]  # fmt: skip
+    tips = oracle.dgm(puma.as_dict(), puma.structure.joint_types, joints)[:, :3, 3]
+    expected = np.empty(len(ids))
+    for k in np.unique(ids):
+        on_k = ids == k
+        centre = tips[on_k & (weight > 0)].mean(axis=0)
+        expected[on_k] = np.linalg.norm(tips[on_k] - centre, axis=1)
+    assert orientation is None
+    np.testing.assert_allclose(sizes, expected, rtol=1e-9, atol=1e-13)
