@@ -245,13 +245,22 @@ def extent(problem: Problem, x, qr):
     """RMS distance to each term's planes (at x) of the terminal point at readings qr (first
     tool): the model's extent across its planes."""
     unknowns, params = problem.split(x)
-    rx, ry, rz = terminal_xyz(problem.structure, params, qr.T)
-    total, count = 0.0, 0
+    readings = terminal_xyz(problem.structure, params, qr.T)
+    planes = []
     for term, u in zip(problem.terms, unknowns, strict=True):
         points = terminal_points(problem.structure, params, term) if term.dof_used else None
-        normals, offsets = _plane_geometry(term, u, points)
-        for p in range(term.n_labels):
-            d = normals[p, 0] * rx + normals[p, 1] * ry + normals[p, 2] * rz - offsets[p]
+        planes.append((*_plane_geometry(term, u, points), term.n_labels))
+    return _rms_distance(planes, readings)
+
+
+def _rms_distance(planes, points):
+    """RMS distance of the points (three arrays) to every plane of every term (``planes``:
+    per term, `_plane_geometry`'s normals and offsets and its number of planes)."""
+    px, py, pz = points
+    total, count = 0.0, 0
+    for normals, offsets, n_planes in planes:
+        for p in range(n_planes):
+            d = normals[p, 0] * px + normals[p, 1] * py + normals[p, 2] * pz - offsets[p]
             total = total + jnp.sum(d**2)
             count += d.shape[0]
     return jnp.sqrt(total / count)
@@ -262,7 +271,7 @@ def residuals_with_extent(problem: Problem, x, qr):
     configurations and the readings qr (the same expressions). Why: the search
     differentiates both, and one DGM under jacfwd instead of two took its compile from 5.1 to
     3.9 s (QUICK_COMPILE, 276 touches of three planes, medians of 3 alternated runs; the whole
-    calibration 12.8 -> 11.4 s cold). Plane terms only (`applies`)."""
+    calibration 12.8 -> 11.4 s cold). Plane terms without prior rows (`applies`)."""
     unknowns, params = problem.split(x)
     structure = problem.structure
     joints = jnp.concatenate([t.joints for t in problem.terms] + [qr])
@@ -274,21 +283,15 @@ def residuals_with_extent(problem: Problem, x, qr):
         )
     px, py, pz = terminal_xyz(structure, params, joints.T, tools)
     m = joints.shape[0] - qr.shape[0]
-    rx, ry, rz = px[m:], py[m:], pz[m:]
-    rows, total, count, start = [], 0.0, 0, 0
+    rows, planes, start = [], [], 0
     for term, u in zip(problem.terms, unknowns, strict=True):
         stop = start + term.n_configs
         points = (px[start:stop], py[start:stop], pz[start:stop])
         start = stop
         normals, offsets = _plane_geometry(term, u, points)
+        planes.append((normals, offsets, term.n_labels))
         rows.append((term.weight[:, None] * plane_rows(term, normals, offsets, points)).reshape(-1))
-        for p in range(term.n_labels):
-            d = normals[p, 0] * rx + normals[p, 1] * ry + normals[p, 2] * rz - offsets[p]
-            total = total + jnp.sum(d**2)
-            count += d.shape[0]
-    if problem.prior is not None and problem.prior.n_rows:
-        rows.append(problem.prior.rows(x))
-    return jnp.concatenate(rows), jnp.sqrt(total / count)
+    return jnp.concatenate(rows), _rms_distance(planes, (px[m:], py[m:], pz[m:]))
 
 
 def flatness(problem: Problem, x, qr):

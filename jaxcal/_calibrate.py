@@ -1317,7 +1317,7 @@ def _calibrate_robot(
                 f"(or give those parameters their own prior, --prior {implausible[0]['name']}="
                 f"... for {names_moved}), or rerun with --plausible off to accept it"
             )
-        elif status_code == CONVERGED and _determined(implausible, std):
+        elif status_code == CONVERGED and _determined(implausible, std, prior_kept):
             # The data, not a valley, put these parameters there: each sits many of its own
             # standard deviations from nominal. The nominal file (or the prior) is wrong for
             # them, or the fit is a wrong minimum; only the user can tell which.
@@ -1388,18 +1388,26 @@ _PLACEMENT = re.compile(r"^(base\.\w+|(alpha|d|theta|r|beta)[01])$")
 _WELL_CONDITIONED = 1e4
 
 
-# A parameter this many of its standard deviations from nominal is where the data put it.
+# A parameter is where the data put it when they taught at least this share of what is known
+# about it (the report's data_share, 1 - posterior / prior variance) or, without a prior on
+# it, when its change is at least _DETERMINED_RATIO of its standard deviations.
+_DETERMINED_SHARE = 0.5
 _DETERMINED_RATIO = 10.0
 
 
-def _determined(implausible, std: dict[str, float]) -> bool:
-    """Whether every parameter beyond its bound is determined there by the data: its change
-    is at least _DETERMINED_RATIO of its standard deviations (posterior, with a prior). Along
-    a degenerate valley the deviations are as wide as the slide."""
-    return all(
-        e["name"] in std and abs(e["change"]) >= _DETERMINED_RATIO * std[e["name"]]
-        for e in implausible
-    )
+def _determined(implausible, std: dict[str, float], prior: dict[str, float]) -> bool:
+    """Whether every parameter beyond its bound is determined there by the data. Along a
+    degenerate valley the data teach little (with a prior, the prior holds the valley's
+    direction: a small data share) and the deviations are as wide as the slide."""
+
+    def determined(name, change):
+        if name not in std:
+            return False
+        if name in prior:
+            return 1.0 - (std[name] / prior[name]) ** 2 >= _DETERMINED_SHARE
+        return abs(change) >= _DETERMINED_RATIO * std[name]
+
+    return all(determined(e["name"], e["change"]) for e in implausible)
 
 
 def _one_digit_up(value: float) -> float:

@@ -122,3 +122,5 @@ def test_table_touches_with_a_prior_find_the_real_lengths_and_without_one_are_fl
         assert all(abs(after[n] - truth[n]) < 0.01 for n in after), free.message
     else:
         assert free.status == "implausible", free.message
+        # A collapse along the valley is named as such, not as a robot the data determine.
+        assert "degenerate valley" in free.message and "determine it" not in free.message
