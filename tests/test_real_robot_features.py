@@ -733,3 +733,34 @@ def test_a_tool_determined_far_from_nominal_is_named_and_the_suggested_prior_acc
     assert accepted.status == "converged", accepted.message
     assert jaxcal.validate(puma, term_of(held))["mean"] > 0.01
     assert jaxcal.validate(accepted.robot, term_of(held))["mean"] < 1e-4
+
+
+def test_a_measured_sensor_under_the_ball_is_named_and_the_suggested_prior_predicts_it():
+    """Measured: MUKCa's panda_1 with a sensor between flange and ball
+    (tests/data/mukca_panda1_sensor/README.md), 20-22 mm off on held-out positions with the
+    bundled nominal. The documented settings end implausible on a change the data determine
+    (the ball's z, about +35 mm); the prior the message prints converges, and the calibrated
+    robot predicts the other position to the source's accuracy (<= 0.30 mm, sockets 50 mm
+    apart to 0.2 mm)."""
+    from pathlib import Path
+
+    folder = Path(__file__).parent / "data" / "mukca_panda1_sensor"
+    robot = jaxcal.load_robot(jaxcal.bundled_robot_path("panda_mukca"))
+    method = jaxcal.get_method("point")
+    sockets = jaxcal.Context(distances={(0, 1): 0.05})
+
+    def term(name):
+        return method.build_term(robot, jaxcal.load_data(folder / name, robot, "point"), sockets)
+
+    result = jaxcal.calibrate(robot, term("front.csv"), prior=jaxcal.PriorSpec(0.002, 0.005))
+    assert result.status == "implausible"
+    assert "determine it there" in result.message, result.message
+    moved = {e["name"]: e["change"] for e in result.implausible}
+    assert set(moved) == {"z8"} and 0.03 < moved["z8"] < 0.04, moved
+    suggested = jaxcal.PriorSpec.parse(re.search(r"--prior (\S+)\)", result.message).group(1))
+    accepted = jaxcal.calibrate(robot, term("front.csv"), prior=suggested)
+    assert accepted.status == "converged", accepted.message
+    assert jaxcal.validate(robot, term("left.csv"))["mean"] > 0.015
+    held = jaxcal.validate(accepted.robot, term("left.csv"))
+    assert held["mean"] < 0.30e-3
+    assert abs(held["point_distances"][0]["distance"] - 0.05) < 0.2e-3
