@@ -535,3 +535,17 @@ def simulate_bases(folder: Path) -> dict[str, Base]:
         doc = strict_json(report.read_text())
         out[method] = Base(method, columns, rows, data, truth, doc, extra)
     return out
+
+
+def mukca_terms(folder_name: str):
+    """The bundled MUKCa Panda and a point term (the 50 mm socket distance) for each file of a
+    vendored recording, ``tests/data/<folder_name>/<file>``."""
+    folder = Path(__file__).parent / "data" / folder_name
+    robot = jaxcal.load_robot(jaxcal.bundled_robot_path("panda_mukca"))
+    method = jaxcal.get_method("point")
+    sockets = jaxcal.Context(distances={(0, 1): 0.05})
+
+    def term(name: str):
+        return method.build_term(robot, jaxcal.load_data(folder / name, robot, "point"), sockets)
+
+    return robot, term

@@ -10,7 +10,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from props_support import cli
+from props_support import cli, mukca_terms
 
 import jaxcal
 from jaxcal._measurements import term_residual
@@ -187,15 +187,7 @@ def test_a_measured_mislabeled_stretch_is_rejected():
     the 50 mm distance) must reject exactly those six and calibrate as on clean data: the
     other position's sockets 50 mm apart to 0.2 mm, its held-out error sub-millimetre (kept,
     the six bend the arm: 4-5 mm there)."""
-    from pathlib import Path
-
-    folder = Path(__file__).parent / "data" / "mukca_panda7"
-    robot = jaxcal.load_robot(jaxcal.bundled_robot_path("panda_mukca"))
-    method = jaxcal.get_method("point")
-    sockets = jaxcal.Context(distances={(0, 1): 0.05})
-
-    def term(name):
-        return method.build_term(robot, jaxcal.load_data(folder / name, robot, "point"), sockets)
+    robot, term = mukca_terms("mukca_panda7")
 
     prior = jaxcal.PriorSpec(length=2e-3, angle=5e-3)
     result = jaxcal.calibrate(robot, term("left.csv"), prior=prior)

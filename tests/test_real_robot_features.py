@@ -14,7 +14,7 @@ import re
 import numpy as np
 import numpy_oracle as oracle
 import pytest
-from props_support import cli
+from props_support import cli, mukca_terms
 
 import jaxcal
 from jaxcal._calibrate import base_prior, plausibility_sigmas
@@ -742,15 +742,7 @@ def test_a_measured_sensor_under_the_ball_is_named_and_the_suggested_prior_predi
     (the ball's z, about +35 mm); the prior the message prints converges, and the calibrated
     robot predicts the other position to the source's accuracy (<= 0.30 mm, sockets 50 mm
     apart to 0.2 mm)."""
-    from pathlib import Path
-
-    folder = Path(__file__).parent / "data" / "mukca_panda1_sensor"
-    robot = jaxcal.load_robot(jaxcal.bundled_robot_path("panda_mukca"))
-    method = jaxcal.get_method("point")
-    sockets = jaxcal.Context(distances={(0, 1): 0.05})
-
-    def term(name):
-        return method.build_term(robot, jaxcal.load_data(folder / name, robot, "point"), sockets)
+    robot, term = mukca_terms("mukca_panda1_sensor")
 
     result = jaxcal.calibrate(robot, term("front.csv"), prior=jaxcal.PriorSpec(0.002, 0.005))
     assert result.status == "implausible"
