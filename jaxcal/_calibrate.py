@@ -295,13 +295,13 @@ def _finish(problem: Problem, solution, x0: jax.Array, kept):
     return cov_unit, singular, np.asarray(x_final), np.asarray(rows)
 
 
-# Rejected configurations (weight 0) get this weight for their sizes (`_sizes`): the points
+# Rejected configurations (weight 0) get this weight for their sizes (`_sizes_at`): the points
 # and planes fitted with the weights (w^2) then move by 1e-20 of their pull.
 _TINY_WEIGHT = 1e-10
 
 
-def _sizes(problem: Problem, x0, x1):
-    """Per term, the configuration sizes (and pose orientation sizes) at x0 and at x1, as
+def _sizes_at(problem: Problem, x) -> list:
+    """Per term, the configuration sizes (and pose orientation sizes, else None) at x, as
     `configuration_sizes` defines them (NumPy arrays): each configuration's weighted data rows
     divided by its weight, from the rows program the calibration compiled anyway
     (`_data_rows`). Why: a program of their own took 0.3-0.4 s to compile per calibration."""
@@ -310,22 +310,19 @@ def _sizes(problem: Problem, x0, x1):
     weighted = problem.with_prior(None).with_terms(
         t.with_weight(w) for t, w in zip(problem.terms, safe, strict=True)
     )
-    out = []
-    for x in (x0, x1):
-        rows = np.asarray(_data_rows(weighted, jnp.asarray(x)))
-        per_term, start = [], 0
-        for term, w in zip(problem.terms, safe, strict=True):
-            width = term.rows_per_config
-            block = rows[start : start + term.n_configs * width].reshape(term.n_configs, width)
-            block = block / w[:, None]
-            start += term.n_rows  # the point method's known distances follow its rows
-            if term.method == POSE:
-                per_term.append((np.linalg.norm(block[:, :3], axis=1),
-                                 np.linalg.norm(block[:, 3:], axis=1)))  # fmt: skip
-            else:
-                per_term.append((np.linalg.norm(block, axis=1), None))
-        out.append(per_term)
-    return out
+    rows = np.asarray(_data_rows(weighted, jnp.asarray(x)))
+    per_term, start = [], 0
+    for term, w in zip(problem.terms, safe, strict=True):
+        width = term.rows_per_config
+        block = rows[start : start + term.n_configs * width].reshape(term.n_configs, width)
+        block = block / w[:, None]
+        start += term.n_rows  # the point method's known distances follow its rows
+        if term.method == POSE:
+            per_term.append((np.linalg.norm(block[:, :3], axis=1),
+                             np.linalg.norm(block[:, 3:], axis=1)))  # fmt: skip
+        else:
+            per_term.append((np.linalg.norm(block, axis=1), None))
+    return per_term
 
 
 @dataclasses.dataclass(frozen=True)
@@ -429,7 +426,7 @@ class CalibrationResult:
         out.update(before=[], after=[])
         orientation = {"orientation_before": [], "orientation_after": []}
         names = self.robot.structure.tool_names
-        before, after = _sizes(self.problem, self.x_initial, self.x)
+        before, after = (_sizes_at(self.problem, x) for x in (self.x_initial, self.x))
         for t, term in enumerate(self.problem.terms):
             size0, rot0 = before[t]
             size1, rot1 = after[t]
@@ -599,7 +596,7 @@ def _configuration_sizes(problem: Problem, x) -> list[np.ndarray]:
     """Per term, each configuration's residual size at x, unweighted but measured against the
     points fitted with the term's weights (`configuration_sizes`; for pose data the position
     and orientation errors together, as their rows are)."""
-    return [configuration_size(*parts) for parts in _sizes(problem, x, x)[1]]
+    return [configuration_size(*parts) for parts in _sizes_at(problem, x)]
 
 
 def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[np.ndarray]:

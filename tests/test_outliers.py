@@ -237,12 +237,12 @@ def test_outliers_a_bent_fit_hides_are_found_on_trial(puma):
 
 
 def test_configuration_sizes_of_a_point_term_with_rejected_rows_equal_numpy(puma, points):
-    """The sizes the report and the outlier rounds read (`_sizes`): each configuration's
+    """The sizes the report and the outlier rounds read (`_sizes_at`): each configuration's
     distance to the mean of its point's *kept* configurations, rejected ones (weight 0)
     included in the sizes but not in the means; a NumPy FK of the contract's products."""
     import numpy_oracle as oracle
 
-    from jaxcal._calibrate import _sizes
+    from jaxcal._calibrate import _sizes_at
 
     joints, ids, _ = points
     weight = np.full(len(ids), 2.0)
@@ -250,7 +250,7 @@ def test_configuration_sizes_of_a_point_term_with_rejected_rows_equal_numpy(puma
     term = jaxcal.point_term(puma, joints, ids).with_weight(weight)
     problem = jaxcal.Problem(puma.structure, (term,))
     x = problem.initial_vector(puma)
-    (sizes, orientation), = _sizes(problem, x, x)[1]  # fmt: skip
+    ((sizes, orientation),) = _sizes_at(problem, x)
     tips = oracle.dgm(puma.as_dict(), puma.structure.joint_types, joints)[:, :3, 3]
     expected = np.empty(len(ids))
     for k in np.unique(ids):
