@@ -58,6 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array, take_entries, with_entries
 from ._kinematics import _tool_point, terminal_xyz
 from ._measurements import PLANE, _plane_geometry, plane_rows, terminal_points
 from ._methods import analysis_configs, synthetic_term
@@ -310,12 +311,15 @@ def fit_is_plausible(cost, cost_initial, status, m: int, unit=1.0, noise=None):
     of the studies sit at >= 1e-2 m. Why not a noise-free test of the residual's structure: a
     real robot the base set cannot hold exactly (a tool point millimetres from the last axis)
     ends at a true minimum of 0.1-1 mm RMS, which only the noise level tells from probe noise
-    (measured: one method-1 trial of the paper-practical study at 0.11 m)."""
-    rms = jnp.sqrt(2.0 * cost / m) / unit
-    rms0 = jnp.sqrt(2.0 * cost_initial / m) / unit
-    limit = jnp.maximum(PLAIN_REL * rms0, GOOD_RMS)
+    (measured: one method-1 trial of the paper-practical study at 0.11 m). In NumPy for host
+    values: no eager device operation (`_host`)."""
+    traced = any(isinstance(v, jax.Array) for v in (cost, cost_initial, status, unit))
+    xp = jnp if traced else np
+    rms = xp.sqrt(2.0 * cost / m) / unit
+    rms0 = xp.sqrt(2.0 * cost_initial / m) / unit
+    limit = xp.maximum(PLAIN_REL * rms0, GOOD_RMS)
     if noise is not None:
-        limit = jnp.maximum(limit, NOISE_FACTOR * noise)
+        limit = xp.maximum(limit, NOISE_FACTOR * noise)
     return (rms <= limit) & (status == CONVERGED)
 
 
@@ -624,16 +628,15 @@ def robust_host(
     pass). Returns (Solution over the base set, the whole vector the base set is embedded in,
     info: plain Python values)."""
     kept = tuple(int(i) for i in np.flatnonzero(identifiability.kept_mask))
-    index = jnp.asarray(kept)
     m = problem.n_rows
-    qr = jnp.asarray(random_readings(*robot.joint_bounds()))
+    qr = device_array(random_readings(*robot.joint_bounds()))
     flat0 = float(_flatness_jit(problem, x0, qr))
 
     def folded(x):
         return not float(_flatness_jit(problem, x, qr)) >= MIN_EXTENT * flat0
 
     cost_initial = float(plain.cost_initial)
-    x_plain = x0.at[index].set(plain.x)
+    x_plain = with_entries(x0, kept, plain.x)
     plain_folded = folded(x_plain)
     info = dict(searched=False, folded=plain_folded, attempts=0, scale=1.0, passes=1)
     plausible = bool(
@@ -645,7 +648,7 @@ def robust_host(
     x_b, x_w, s, rms_a, found = jax.device_get(
         _search_jit(plan, problem, x0, qr, options, jax.random.key(seed), unit)
     )
-    x_b, x_w = jnp.asarray(x_b), jnp.asarray(x_w)
+    x_b, x_w = device_array(x_b), device_array(x_w)
     iterations = int(plain.iterations) + int(found["search_iterations"])
     info.update(
         searched=True,
@@ -654,24 +657,26 @@ def robust_host(
         search_normalised_rms=float(found["search_normalised_rms"]),
     )
     best = (plain, x0, np.inf if plain_folded else float(plain.cost), plain_folded)
-    polish = solve(problem.restrict(kept, x_b), options, solver, x_b[index])
+    polish = solve(problem.restrict(kept, x_b), options, solver, take_entries(x_b, kept))
     iterations += int(polish.iterations)
-    polish_folded = folded(x_b.at[index].set(polish.x))
+    polish_folded = folded(with_entries(x_b, kept, polish.x))
     score = np.inf if polish_folded else float(polish.cost)
     info["passes"] = 2
     if replaces(1, score, best[2]):
         best = (polish, x_b, score, polish_folded)
     if bool(needs_wide(plan, float(polish.cost), m, float(s), float(rms_a))):
         wide, positions = wide_columns(plan)
-        w = solve(problem.restrict(wide, x_w), options, solver, x_w[jnp.asarray(wide)])
+        w = solve(problem.restrict(wide, x_w), options, solver, take_entries(x_w, wide))
         iterations += int(w.iterations)
-        x_wide = x_w.at[jnp.asarray(wide)].set(w.x)
+        x_wide = with_entries(x_w, wide, w.x)
         w_folded = folded(x_wide)
         info["passes"] = 3
         if replaces(2, np.inf if w_folded else float(w.cost), best[2]):
             best = (as_kept(w, positions), x_wide, float(w.cost), w_folded)
     solution, x_ref, _, info["folded"] = best
     solution = dataclasses.replace(
-        solution, iterations=jnp.asarray(iterations), cost_initial=jnp.asarray(cost_initial)
+        solution,
+        iterations=device_array(iterations),
+        cost_initial=device_array(cost_initial),
     )
     return solution, x_ref, info

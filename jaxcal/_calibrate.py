@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, robust_host
+from ._host import device_array, take_entries, with_entries
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
 from ._measurements import PLANE, POSE, Term
 from ._methods import analysis_configs, plane_starts, synthetic_term
@@ -279,7 +280,7 @@ def _finish(problem: Problem, solution, x0: jax.Array, kept):
     of the scaled J, which does not square the condition number. Why: the QR of J cost
     ~10 ms at N = 10,000 (position), a fifth of the whole solve, and compiling it (or the
     small b x b algebra) ~0.2-0.3 s a calibration (docs/performance.md)."""
-    x_final = x0.at[jnp.asarray(kept)].set(solution.x)
+    x_final = with_entries(x0, kept, solution.x)
     # Without its prior: the data rows do not read it, and the same compiled program then
     # serves the problem with and without one.
     rows = _data_rows(problem.with_prior(None), x_final)
@@ -395,7 +396,7 @@ class CalibrationResult:
         """Per plane: id, paper coefficients a, b, c (None through the origin), normal, offset,
         and whether it was known or identified."""
         out = []
-        unknowns, _ = self.problem.split(jnp.asarray(self.x))
+        unknowns, _ = self.problem.split(np.asarray(self.x))
         for term, u in zip(self.problem.terms, unknowns, strict=True):
             if term.method != PLANE:
                 continue
@@ -405,7 +406,7 @@ class CalibrationResult:
 
     def anchors(self) -> list[dict]:
         out = []
-        unknowns, _ = self.problem.split(jnp.asarray(self.x))
+        unknowns, _ = self.problem.split(np.asarray(self.x))
         for term, u in zip(self.problem.terms, unknowns, strict=True):
             if term.method == "distance":
                 a = np.asarray(term.anchor if term.anchor_known else u)
@@ -1049,7 +1050,7 @@ def _calibrate_robot(
 
     if prior_kept:
         center, inv_sigma, mask = prior_vectors(names, prior_kept, np.asarray(x0))
-        prior_rows = Prior(jnp.asarray(center), jnp.asarray(inv_sigma), mask)
+        prior_rows = Prior(device_array(center), device_array(inv_sigma), mask)
     else:
         prior_rows = None
 
@@ -1060,7 +1061,7 @@ def _calibrate_robot(
     check = not allow_weak_data and not prior_kept
     solved = _scaled(problem, base_weights, row_scale).with_prior(prior_rows)
     solve_jit = _solve_program(solved)
-    solution = solve_jit(solved.restrict(kept, x0), options, solver, x0[jnp.asarray(kept)])
+    solution = solve_jit(solved.restrict(kept, x0), options, solver, take_entries(x0, kept))
     # Refuse weak data before anything else is read back. The solve starts at x0 over the
     # same rows, so its first J^T J is the data's (no prior rows when checking).
     fast = _excitation(solved, x0, kept, solution.normal_initial) if check else None
@@ -1146,7 +1147,7 @@ def _calibrate_robot(
             base_weights = _without(own_weights, mask)
             m, dof = m_all - _rows_of(mask, problem), dof_all - _rows_of(mask, problem)
             start = _scaled(problem, base_weights, start_scale).with_prior(prior_rows)
-            fit = solve_jit(start.restrict(kept, x_ref), options, solver, x_ref[jnp.asarray(kept)])
+            fit = solve_jit(start.restrict(kept, x_ref), options, solver, take_entries(x_ref, kept))
             iterations += int(fit.iterations)
             row_scale = start_scale
             if prior_kept and noise is None:
@@ -1158,7 +1159,7 @@ def _calibrate_robot(
             """Per term the configurations' sizes at the fit (against the points it used:
             rejected rows do not pull them), and the sizes tested: the deletion residuals
             (`_deletion_factors`), so that an outlier the fit bent towards cannot hide."""
-            x_now = jnp.asarray(x_ref).at[jnp.asarray(kept)].set(fit.x)
+            x_now = with_entries(x_ref, kept, fit.x)
             # Built like the result's problem (its prior too, which sizes do not read): the
             # report's residuals reuse this compiled program.
             fitted = _scaled(problem, _without(own_weights, mask), 1.0).with_prior(prior_rows)
@@ -1205,7 +1206,7 @@ def _calibrate_robot(
     robust_weights = None
     if loss != "linear":
         for _ in range(_IRLS_MAX_ROUNDS):
-            x_now = jnp.asarray(x_ref).at[jnp.asarray(kept)].set(solution.x)
+            x_now = with_entries(x_ref, kept, solution.x)
             rows = np.asarray(_data_rows(problem, x_now))
             new = _robust_weights(problem, rows, base_weights, loss)
             if (
@@ -1231,7 +1232,7 @@ def _calibrate_robot(
 
     cov_unit, singular, x_final, rows = jax.device_get(_finish(solved, solution, x_ref, kept))
     # Unscaled rows, with the points the fit used (rejected outliers do not pull them).
-    final = np.asarray(_data_rows(_scaled(problem, base_weights, 1.0), jnp.asarray(x_final)))
+    final = np.asarray(_data_rows(_scaled(problem, base_weights, 1.0), device_array(x_final)))
     # The fit's RMS is over the rows it used (rejected outliers are reported on their own).
     used = np.concatenate([
         np.concatenate([np.repeat(np.asarray(w) > 0, t.rows_per_config),

@@ -103,7 +103,7 @@ def run(args) -> int:
         # Before: the nominal robot against the known plane (method 1) or against the plane
         # fitted to its own touches (eq. 12, method 2); after: the calibrated robot against
         # the known or identified plane.
-        unknowns, _ = result.problem.split(result.x)
+        unknowns, _ = result.problem.split(np.asarray(result.x))
         ((_, identified, _),) = result.problem.terms[0].planes_at(unknowns[0])
         before = start[0].distance(terminal_points(nominal, held_planar.joints))
         after = identified.distance(terminal_points(result.robot, held_planar.joints))

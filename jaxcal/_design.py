@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._host import device_array
 from ._measurements import PLANE, Term
 from ._methods import Context, get_method
 from ._planes import Plane
@@ -699,11 +700,11 @@ def _term_at(template: Term, joints, labels) -> Term:
     n = len(joints)
     return dataclasses.replace(
         template,
-        joints=jnp.asarray(joints),
-        targets=jnp.zeros((n, template.targets.shape[1])),
-        labels=jnp.asarray(labels, dtype=jnp.int32),
-        weight=jnp.ones(n),
-        tools=jnp.zeros(n, dtype=jnp.int32),
+        joints=device_array(joints),
+        targets=device_array(np.zeros((n, template.targets.shape[1]))),
+        labels=device_array(labels, dtype=np.int32),
+        weight=device_array(np.ones(n)),
+        tools=device_array(np.zeros(n, dtype=np.int32)),
     )
 
 
@@ -830,7 +831,7 @@ def design(
     pick_criterion = "A" if inner == "A" else "D"
     ridge = 1e-6 * float(np.einsum("nrb,nrb->", g_opt, g_opt)) / (n_pool * b)
     chosen, swaps = _select(
-        jnp.asarray(g_opt), jnp.asarray(labels, dtype=jnp.int32), jnp.asarray(quota), k,
+        device_array(g_opt), device_array(labels, dtype=np.int32), device_array(quota), k,
         pick_criterion, sweeps, ridge,
     )  # fmt: skip
     chosen = np.asarray(chosen)
@@ -843,15 +844,15 @@ def design(
     term0 = _term_at(template, q0, design_labels)
     setting = _Setting(
         problem=Problem(robot.structure, (term0,)),
-        x=jnp.asarray(x0),
-        scale=jnp.asarray(np.diag(scale) @ transform if criterion == "V" else scale),
-        low=jnp.asarray(low),
-        high=jnp.asarray(high),
-        periodic=jnp.asarray(_periodic(robot)),
-        step_size=jnp.asarray(step_size * (high - low)),
-        normals=jnp.asarray(plane_rows[design_labels, :3] if planar else np.zeros((k, 3))),
-        offsets=jnp.asarray(plane_rows[design_labels, 3] if planar else np.zeros(k)),
-        tools=jnp.zeros(k, dtype=jnp.int32),
+        x=device_array(x0),
+        scale=device_array(np.diag(scale) @ transform if criterion == "V" else scale),
+        low=device_array(low),
+        high=device_array(high),
+        periodic=device_array(_periodic(robot)),
+        step_size=device_array(step_size * (high - low)),
+        normals=device_array(plane_rows[design_labels, :3] if planar else np.zeros((k, 3))),
+        offsets=device_array(plane_rows[design_labels, 3] if planar else np.zeros(k)),
+        tools=device_array(np.zeros(k, dtype=np.int32)),
     )
     label = f"design {method} ({criterion})"
     refined = _refine(setting, q0, steps, kept, inner, planar, label, quiet)

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array
 from ._kinematics import (
     chain,
     contract,
@@ -106,11 +107,11 @@ class Term:
     def __post_init__(self):
         n = self.joints.shape[0]
         if self.tools is None:
-            object.__setattr__(self, "tools", jnp.zeros(n, dtype=jnp.int32))
+            object.__setattr__(self, "tools", device_array(np.zeros(n, dtype=np.int32)))
         if self.lengths is None:
-            object.__setattr__(self, "lengths", jnp.zeros(len(self.pairs)))
+            object.__setattr__(self, "lengths", device_array(np.zeros(len(self.pairs))))
         if self.anchor is None:
-            object.__setattr__(self, "anchor", jnp.zeros(0))
+            object.__setattr__(self, "anchor", device_array(np.zeros(0)))
 
     _LEAVES = ("joints", "targets", "labels", "planes", "weight", "tools", "lengths", "anchor")
     _STATIC = ("method", "n_labels", "label_ids", "charts", "group_size", "pairs", "anchor_known")
@@ -191,22 +192,22 @@ class Term:
             )
         return dataclasses.replace(
             self,
-            joints=jnp.asarray(np.asarray(self.joints)[rows]),
-            targets=jnp.asarray(np.asarray(self.targets)[rows]),
-            labels=jnp.asarray(labels),
-            weight=jnp.asarray(np.asarray(self.weight)[rows]),
-            tools=jnp.asarray(np.asarray(self.tools)[rows]),
+            joints=device_array(np.asarray(self.joints)[rows]),
+            targets=device_array(np.asarray(self.targets)[rows]),
+            labels=device_array(labels),
+            weight=device_array(np.asarray(self.weight)[rows]),
+            tools=device_array(np.asarray(self.tools)[rows]),
         )
 
     def planes_at(self, unknowns) -> list[tuple[int, Plane, bool]]:
-        """(plane id, plane, known) for each plane at given unknown values (host-side)."""
-        unknowns = jnp.asarray(unknowns, dtype=jnp.float64)
+        """(plane id, plane, known) for each plane at given unknown values (host-side, in
+        NumPy: no eager device operation)."""
+        unknowns = np.asarray(unknowns, dtype=np.float64)
+        rows = np.asarray(self.planes)
         out, cursor = [], 0
         for p, (plane_id, chart) in enumerate(zip(self.label_ids, self.charts, strict=True)):
             width = len(chart_unknown_names(plane_id, chart))
-            normal, offset = chart_geometry(
-                self.planes[p], chart, unknowns[cursor : cursor + width]
-            )
+            normal, offset = chart_geometry(rows[p], chart, unknowns[cursor : cursor + width])
             cursor += width
             out.append(
                 (plane_id, Plane(tuple(np.asarray(normal)), float(offset)), chart == "known")
@@ -500,10 +501,13 @@ def _as_joints(joints, n_joints: int, what: str) -> jax.Array:
         )
     if not np.all(np.isfinite(joints)):
         raise ValueError(f"{what}: joint readings contain NaN or inf; remove those rows")
-    return jnp.asarray(joints)
+    return device_array(joints)
 
 
 def _weights(weight, n: int) -> jax.Array:
+    if not isinstance(weight, jax.Array):  # host values: built on the host, compiling nothing
+        weight = np.asarray(weight, dtype=np.float64)
+        weight = device_array(np.full(n, weight) if weight.ndim == 0 else weight)
     weight = jnp.asarray(weight, dtype=jnp.float64)
     if weight.ndim == 0:
         weight = jnp.full(n, weight)
@@ -517,7 +521,7 @@ def _weights(weight, n: int) -> jax.Array:
 def _tool_indices(robot: Robot, tools, n: int, what: str) -> jax.Array:
     """Per-configuration tool indices from names or indices (None: the first tool)."""
     if tools is None:
-        return jnp.zeros(n, dtype=jnp.int32)
+        return device_array(np.zeros(n, dtype=np.int32))
     tools = np.asarray(tools)
     if tools.shape != (n,):
         raise ValueError(f"{what}: give one tool per configuration ({n}), not {tools.shape}")
@@ -527,11 +531,11 @@ def _tool_indices(robot: Robot, tools, n: int, what: str) -> jax.Array:
             raise ValueError(f"{what}: tool index out of range 0..{robot.structure.n_tools - 1}")
     else:
         index = np.array([robot.structure.tool_index(None if t == "" else str(t)) for t in tools])
-    return jnp.asarray(index, dtype=jnp.int32)
+    return device_array(index, dtype=np.int32)
 
 
 def _empty_planes():
-    return jnp.zeros((0, 10))
+    return device_array(np.zeros((0, 10)))
 
 
 def _measured_term(method, robot, joints, targets, width, weight, tools) -> Term:
@@ -543,8 +547,8 @@ def _measured_term(method, robot, joints, targets, width, weight, tools) -> Term
     return Term(
         method,
         joints,
-        jnp.asarray(targets),
-        jnp.zeros(n, dtype=jnp.int32),
+        device_array(targets),
+        device_array(np.zeros(n, dtype=np.int32)),
         _empty_planes(),
         _weights(weight, n),
         tools=_tool_indices(robot, tools, n, f"{method} data"),
@@ -572,7 +576,7 @@ def distance_term(
     anchor = np.asarray(anchor, dtype=np.float64)
     if anchor.shape != (4,) or not np.all(np.isfinite(anchor)):
         raise ValueError("distance data: the anchor is x, y, z, offset (four finite numbers)")
-    return dataclasses.replace(term, anchor=jnp.asarray(anchor), anchor_known=anchor_known)
+    return dataclasses.replace(term, anchor=device_array(anchor), anchor_known=anchor_known)
 
 
 def _dense_labels(ids, what: str) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -623,9 +627,9 @@ def plane_term(
     return Term(
         PLANE,
         joints,
-        jnp.zeros((n, 0)),
-        jnp.asarray(labels),
-        jnp.asarray(np.stack(rows)),
+        device_array(np.zeros((n, 0))),
+        device_array(labels),
+        device_array(np.stack(rows)),
         _weights(weight, n),
         tools=_tool_indices(robot, tools, n, "plane data"),
         n_labels=len(label_ids),
@@ -662,13 +666,13 @@ def _point_term_arrays(joints, point_ids, weight, tools, distances) -> Term:
         lengths.append(float(length))
     return Term(
         POINT,
-        jnp.asarray(joints),
-        jnp.zeros((n, 0)),
-        jnp.asarray(labels),
+        device_array(joints),
+        device_array(np.zeros((n, 0))),
+        device_array(labels),
         _empty_planes(),
-        jnp.asarray(weight),
-        tools=jnp.asarray(tools, dtype=jnp.int32),
-        lengths=jnp.asarray(np.array(lengths, dtype=np.float64)),
+        device_array(weight),
+        tools=device_array(tools, dtype=np.int32),
+        lengths=device_array(np.array(lengths, dtype=np.float64)),
         n_labels=len(label_ids),
         label_ids=label_ids,
         group_size=size if contiguous else 0,

@@ -16,9 +16,9 @@ from __future__ import annotations
 import dataclasses
 import difflib
 
-import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array
 from ._measurements import (
     DISTANCE,
     PLANE,
@@ -245,11 +245,11 @@ def synthetic_term(robot: Robot, like: Term, n_configs: int, rng: np.random.Gene
         rows = like.rows_per_config
         return dataclasses.replace(
             like,
-            joints=jnp.asarray(joints),
-            targets=jnp.zeros((n_configs, rows)),
-            labels=jnp.zeros(n_configs, dtype=jnp.int32),
-            weight=jnp.full(n_configs, weight),
-            tools=jnp.asarray(tools),
+            joints=device_array(joints),
+            targets=device_array(np.zeros((n_configs, rows))),
+            labels=device_array(np.zeros(n_configs, dtype=np.int32)),
+            weight=device_array(np.full(n_configs, weight)),
+            tools=device_array(tools),
         )
     if like.method == PLANE:
         planes = np.asarray(like.planes)
@@ -259,11 +259,11 @@ def synthetic_term(robot: Robot, like: Term, n_configs: int, rng: np.random.Gene
         )
         return dataclasses.replace(
             like,
-            joints=jnp.asarray(joints),
-            targets=jnp.zeros((n_configs, 0)),
-            labels=jnp.asarray(plane_index, dtype=jnp.int32),
-            weight=jnp.full(n_configs, weight),
-            tools=jnp.asarray(tools),
+            joints=device_array(joints),
+            targets=device_array(np.zeros((n_configs, 0))),
+            labels=device_array(plane_index, dtype=np.int32),
+            weight=device_array(np.full(n_configs, weight)),
+            tools=device_array(tools),
         )
     if like.method == POINT:
         n_groups = max(3, n_configs // POINT_GROUP_SIZE, 2 * len(like.pairs) + 1)

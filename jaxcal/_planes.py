@@ -219,17 +219,19 @@ def chart_start(row: np.ndarray, chart: str) -> np.ndarray:
 
 
 def chart_geometry(row, chart: str, unknowns):
-    """Unit normal (3,) and offset of a plane at its chart's unknowns (traced); a projected
-    plane depends on the terminal points instead (`tls_plane`)."""
+    """Unit normal (3,) and offset of a plane at its chart's unknowns (traced; in NumPy when
+    both are NumPy arrays, for host-side reports); a projected plane depends on the terminal
+    points instead (`tls_plane`)."""
     if chart == "projected":
         raise ValueError("a projected plane is the TLS plane of its points; use tls_plane")
     if chart == "known":
         return row[:3], row[3]
+    xp = np if isinstance(row, np.ndarray) and isinstance(unknowns, np.ndarray) else jnp
     if chart == "abc":
-        norm = jnp.sqrt(jnp.sum(unknowns**2))
+        norm = xp.sqrt(xp.sum(unknowns**2))
         return unknowns / norm, -1.0 / norm
     direction = row[:3] + unknowns[0] * row[4:7] + unknowns[1] * row[7:10]
-    return direction / jnp.sqrt(jnp.sum(direction**2)), row[3] + unknowns[2]
+    return direction / xp.sqrt(xp.sum(direction**2)), row[3] + unknowns[2]
 
 
 def chart_unknowns(row, chart: str, normal, offset):

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array
 from ._measurements import Term, weighted_rows
 from ._robot import Robot, RobotStructure
 from ._runtime import require_x64
@@ -114,8 +115,8 @@ class Problem:
         """``[initial method unknowns, robot parameters]``."""
         unknowns = [term.initial_unknowns() for term in self.terms]
         head = np.concatenate(unknowns) if unknowns else np.zeros(0)
-        # Assembled in NumPy: one transfer instead of two eager device operations.
-        return jnp.asarray(np.concatenate([head, np.asarray(robot.params)]))
+        # Assembled in NumPy and copied: no eager device operation (`_host`).
+        return device_array(np.concatenate([head, np.asarray(robot.params)]))
 
     def split(self, x: jax.Array) -> tuple[list[jax.Array], jax.Array]:
         """Per-term unknowns and the robot parameters of a stacked unknown vector."""

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array
 from ._kinematics import chain, point_and_joint_jacobian
 from ._robot import Robot, RobotStructure
 from ._runtime import QUICK_COMPILE
@@ -197,11 +198,11 @@ def joints_on_planes(
         q, gap = _planes_once(
             robot.structure,
             robot.params,
-            jnp.asarray(start),
-            jnp.asarray(normals[plane_index[idx]]),
-            jnp.asarray(offsets[plane_index[idx]] + shifts[idx]),
-            jnp.asarray(robot.joint_bounds()[0]),
-            jnp.asarray(tools[idx]),
+            device_array(start),
+            device_array(normals[plane_index[idx]]),
+            device_array(offsets[plane_index[idx]] + shifts[idx]),
+            device_array(robot.joint_bounds()[0]),
+            device_array(tools[idx]),
         )
         return np.asarray(q), np.abs(np.asarray(gap)) <= tol
 
@@ -234,10 +235,10 @@ def joints_meeting(
         q, gap = _points_once(
             robot.structure,
             robot.params,
-            jnp.asarray(start),
-            jnp.asarray(targets[point_ids[idx]]),
-            jnp.asarray(robot.joint_bounds()[0]),
-            jnp.asarray(tools[idx]),
+            device_array(start),
+            device_array(targets[point_ids[idx]]),
+            device_array(robot.joint_bounds()[0]),
+            device_array(tools[idx]),
         )
         return np.asarray(q), np.asarray(gap) <= tol
 
@@ -253,9 +254,9 @@ def joints_meeting(
 def terminal_points(robot: Robot, joints, tools=None) -> np.ndarray:
     """Terminal points (N, 3) as NumPy, for host-side set-up work (``tools``: per
     configuration tool indices, default the first tool)."""
-    joints = jnp.asarray(joints)
+    joints = device_array(joints)
     if tools is not None:
-        tools = jnp.asarray(tools, dtype=jnp.int32)
+        tools = device_array(tools, dtype=np.int32)
     return np.asarray(_points_jit(robot.structure, robot.params, joints, tools))
 
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._data import Dataset
-from ._kinematics import chain, frame_to_arrays
+from ._kinematics import chain, frame_to_arrays, tool_frame
 from ._methods import generic_anchor, get_method
 from ._planes import Plane
 from ._robot import Robot
@@ -86,8 +86,6 @@ def simulate_data(
     measure every configuration with each of them (one row per tool), the others cycle
     through them. ``anchor``: the distance method's (x, y, z, offset) (default generic).
     """
-    from ._kinematics import tool_frame
-
     kind = get_method(method).kind
     tools = [0] if tools is None else [int(t) for t in tools]
     used_planes = {p: Plane.coerce(v) for p, v in (planes or {}).items()}
@@ -100,7 +98,7 @@ def simulate_data(
         position = np.empty((len(true_joints), 3))
         for k in tools:
             rows = tool_rows == k
-            r, p = tool_frame(real, true_joints[rows], tool=k)
+            r, p = _tool_frame_jit(real, true_joints[rows], tool=k)
             rotation[rows], position[rows] = np.asarray(r), np.asarray(p)
         m = len(true_joints)
         if kind == "distance":
@@ -110,9 +108,9 @@ def simulate_data(
         else:
             targets = position + noise.sensor * rng.normal(size=position.shape)
         if kind == "pose":
-            tilt = np.asarray(exp_so3(noise.orientation * rng.normal(size=(m, 3))))
+            tilt = np.asarray(_exp_so3_jit(noise.orientation * rng.normal(size=(m, 3))))
             measured = tilt @ rotation
-            targets = np.concatenate([targets, np.asarray(log_so3(measured))], axis=1)
+            targets = np.concatenate([targets, np.asarray(_log_so3_jit(measured))], axis=1)
         ids = None
     elif kind == "plane":
         if not used_planes:
@@ -179,7 +177,6 @@ def patch_touches(
     the readings carry ``noise.joints``. Raises ValueError when no touch of the plane lands in
     the patch with the probe so held.
     """
-    from ._kinematics import tool_frame
     from ._sampling import joints_on_planes
 
     if int(n) < 1:
@@ -194,7 +191,7 @@ def patch_touches(
         raise ValueError(f"patch_touches: centre {centre.tolist()} must be a finite x, y, z")
 
     def in_patch(joints):
-        rotation, point = (np.asarray(a) for a in tool_frame(real, joints))
+        rotation, point = (np.asarray(a) for a in _tool_frame_jit(real, joints))
         along = np.abs(rotation[:, :, 2] @ normal)
         on_plane = point - np.outer(point @ normal - plane.offset, normal)
         near = np.linalg.norm(on_plane - centre, axis=1) < radius
@@ -423,4 +420,9 @@ def simulate_traced(
 
 
 _touch_planes_jit = jax.jit(touch_planes, static_argnums=(0, 3, 9))
+# Host-side set-up in one compiled program each: eagerly, every operation of the DGM compiled
+# a program of its own (~50 of them, 0.8 s of a cold `simulate`; `_host`).
+_tool_frame_jit = jax.jit(tool_frame, static_argnames="tool")
+_exp_so3_jit = jax.jit(exp_so3)
+_log_so3_jit = jax.jit(log_so3)
 _meet_points_jit = jax.jit(meet_points, static_argnums=(0, 4, 5, 9))

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array, with_entries
 from ._measurements import PLANE, POINT, Term, _group_means, configuration_sizes, terminal_points
 from ._outliers import configuration_size, outliers_among_all, sizes_about_medians
 from ._planes import chart_unknown_names, chart_unknowns, tls_plane
@@ -118,13 +119,13 @@ def validate(robot: Robot, terms, unknowns=None, method: str | None = None) -> d
     if unknowns is not None:
         given = [np.asarray(u, dtype=np.float64) for u in unknowns]
         head = np.concatenate(given) if given else np.zeros(0)
-        x0 = jnp.asarray(np.concatenate([head, np.asarray(robot.params)]))
+        x0 = device_array(np.concatenate([head, np.asarray(robot.params)]))
     elif problem.n_unknowns and _closed_form_applies(problem):
-        x0 = x0.at[: problem.n_unknowns].set(_planes_by_tls(problem, x0))
+        x0 = with_entries(x0, np.arange(problem.n_unknowns), _planes_by_tls(problem, x0))
         fit_status = "converged"  # the exact minimiser, in closed form
     elif problem.n_unknowns:
         solution = _fit_unknowns(problem, x0)
-        x0 = x0.at[: problem.n_unknowns].set(solution.x)
+        x0 = with_entries(x0, np.arange(problem.n_unknowns), solution.x)
         fit_status = STATUS_NAMES[int(solution.status)]
     sizes = jax.device_get(_sizes(problem, x0))
     position = np.concatenate([np.asarray(s) for s, _ in sizes])
@@ -142,7 +143,7 @@ def validate(robot: Robot, terms, unknowns=None, method: str | None = None) -> d
             if np.any(tools == k)
         }
     doc["sizes"] = [float(v) for v in position]
-    unknown_parts, params = problem.split(jnp.asarray(x0))
+    unknown_parts, params = problem.split(np.asarray(x0))
     doc["planes"] = [
         plane.to_json(plane_id, known)
         for term, u in zip(problem.terms, unknown_parts, strict=True)
@@ -156,13 +157,21 @@ def validate(robot: Robot, terms, unknowns=None, method: str | None = None) -> d
     return doc
 
 
+@partial(jax.jit, static_argnums=0)
+def _points_and_means(structure, params, term: Term):
+    """A point term's terminal points (n_configs, 3) and its fitted points, the group means
+    (n_labels, 3): one compiled program, where the eager DGM compiled each of its operations."""
+    coords = terminal_points(structure, params, term)
+    return jnp.stack(coords, axis=1), jnp.stack(_group_means(term, coords), axis=1)
+
+
 def suspect_rows(robot: Robot, terms, sizes) -> list[dict]:
     """The configurations beyond the gross-outlier bound at this robot (`_outliers`), named,
     not left out: the figures above count every row. Point data are measured about each group's
     median (a mislabeled row drags the mean the figures use); other data by their sizes."""
     measured = [
         sizes_about_medians(
-            term, np.stack(terminal_points(robot.structure, robot.params, term), axis=1)
+            term, np.asarray(_points_and_means(robot.structure, robot.params, term)[0])
         )
         if term.method == POINT
         else configuration_size(*parts)
@@ -183,8 +192,7 @@ def point_distances(robot: Robot, terms) -> list[dict]:
     for term in terms:
         if term.method != POINT or not term.pairs:
             continue
-        means = _group_means(term, terminal_points(robot.structure, robot.params, term))
-        means = np.stack([np.asarray(m) for m in means], axis=1)
+        means = np.asarray(_points_and_means(robot.structure, robot.params, term)[1])
         for (a, b), length in zip(term.pairs, np.asarray(term.lengths), strict=True):
             gap = float(np.linalg.norm(means[a] - means[b]))
             out.append(

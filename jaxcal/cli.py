@@ -316,7 +316,7 @@ def cmd_calibrate(args) -> int:
         entry["file"] = str(sources[entry["term"]][1])
         entry["row"] = int(fitted_rows[entry["term"]][entry["configuration"]])
     if held is not None:
-        unknowns, _ = result.problem.split(result.x)
+        unknowns, _ = result.problem.split(np.asarray(result.x))
         check = validate(result.robot, held, unknowns=[np.asarray(u) for u in unknowns])
         before = validate(robot, held, unknowns=None)
         report["holdout"] = {
