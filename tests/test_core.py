@@ -143,6 +143,45 @@ def test_renaming_a_robot_or_its_ranges_does_not_recompile(puma, sample_joints):
     assert _jacobian._cache_size() == size
 
 
+def test_building_terms_from_host_data_compiles_nothing(puma):
+    """Term builders copy host data to the device (`_host`): no XLA program per new shape
+    (eager jnp.asarray / zeros / full each compiled one, 10-15 ms apiece on CPU), and the
+    same builders still take traced weights inside a jit."""
+    from jax._src.dispatch import BACKEND_COMPILE_EVENT
+
+    compiled = []
+
+    def listen(event, seconds, **_):
+        if event == BACKEND_COMPILE_EVENT:
+            compiled.append(seconds)
+
+    rng = np.random.default_rng(11)
+    n = 23  # a shape no other test builds, so nothing is cached from earlier tests
+    joints = rng.uniform(-1.0, 1.0, (n, 6))
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        position = jaxcal.position_term(puma, joints, rng.normal(size=(n, 3)), weight=2.0)
+        pose = jaxcal.pose_term(puma, joints, rng.normal(size=(n, 6)))
+        plane = jaxcal.plane_term(puma, joints, {0: ((0.0, 0.0, 1.0), 0.3)}, unknown=True)
+        point = jaxcal.point_term(puma, joints, np.repeat([0, 1], [12, 11]))
+        held = position.subset(np.arange(7))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiled == []
+    np.testing.assert_array_equal(np.asarray(position.joints), joints)
+    np.testing.assert_array_equal(np.asarray(position.weight), np.full(n, 2.0))
+    assert position.joints.dtype == jnp.float64 and position.tools.dtype == jnp.int32
+    assert pose.targets.shape == (n, 6) and plane.planes.shape == (1, 10)
+    assert point.n_labels == 2 and held.n_configs == 7
+    np.testing.assert_array_equal(np.asarray(held.targets), np.asarray(position.targets)[:7])
+
+    @jax.jit
+    def total_weight(w):
+        return jnp.sum(position.with_weight(w).weight)
+
+    assert float(total_weight(jnp.float64(0.5))) == pytest.approx(0.5 * n)
+
+
 def test_one_sweep_trial_matches_calibrate_on_the_same_data(puma):
     """The traced trial of `jaxcal sweep` and `jaxcal.calibrate` on its very data agree on
     the held-out position error (the same core, the same numbers)."""
