@@ -820,7 +820,9 @@ def calibrate(
             ``tool_form`` says "point". Not applied when ``identifiability``, ``free``,
             ``fix`` or ``prefer`` name the file's own tool parameters, nor after a robust
             search that reached a fit at the noise floor (implausible only because the real
-            robot is far from nominal: the re-gauge already wrote its tool in the file's form).
+            robot is far from nominal: the re-gauge already wrote its tool in the file's form),
+            nor after one that ended implausible in the arm's parameters alone (a degenerate
+            valley the point form shares: `_valley_of_the_arm`).
         strategy: ``"robust"`` (default): for planar data with Levenberg-Marquardt and no
             prior, the plain solve first and, when its fit is not plausible (RMS above
             max(1e-4 x the initial RMS, 0.1 mm), or a robot folded onto the plane), the
@@ -890,6 +892,8 @@ def calibrate(
             return first
         if first.status == "converged" and not _searched_in_vain(first):
             return first
+        if _valley_of_the_arm(first, tool_names):
+            return first
     # The file's tool form cannot reach every point (see `_polar_tool_floored`), or it did not
     # end well (a stall, the iteration limit, an implausible robot): identify the tools as
     # points, the regular form (and keep the better outcome).
@@ -945,6 +949,23 @@ def _searched_in_vain(result: CalibrationResult) -> bool:
         result.search is not None
         and result.search.get("searched")
         and not result.search.get("fit_plausible")
+    )
+
+
+def _valley_of_the_arm(result: CalibrationResult, tool_names) -> bool:
+    """Whether a result is implausible along a valley of the arm: the robust search ran and
+    reached no fit at the noise floor, and no parameter beyond its bound belongs to a frame
+    tool. The tools' point form differs from the file's only in those tools' parameters (and
+    the polar form is not floored, or it would not have been tried): its search walks the
+    same valley and pays a second search program for it. Measured on the touches of
+    `benchmarks/table_touches.py` with the probe as a polar tool 10 mm off the last axis, no
+    prior: file form d2 -0.103 m, r2 +0.25 m (and d3, r4), point form d2 -0.107 m, r2 +0.29 m,
+    both implausible, the second attempt 7.6 s of a 17.3 s command."""
+    return bool(
+        result.status == IMPLAUSIBLE
+        and _searched_in_vain(result)
+        and result.implausible
+        and not any(e["name"] in tool_names for e in result.implausible)
     )
 
 

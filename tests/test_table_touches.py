@@ -124,3 +124,46 @@ def test_table_touches_with_a_prior_find_the_real_lengths_and_without_one_are_fl
         assert free.status == "implausible", free.message
         # A collapse along the valley is named as such, not as a robot the data determine.
         assert "degenerate valley" in free.message and "determine it" not in free.message
+
+
+def test_a_valley_of_the_arm_is_not_searched_again_with_the_tool_as_a_point(tmp_path, monkeypatch):
+    """The Motoman-like arm with its probe described as a polar tool (10 mm off the last
+    axis, so its d is kept), touching the three tables: without a prior the robot slides
+    along a valley of the arm and ends `implausible` naming only arm lengths, each far from
+    the real robot's; the tools' point form (which differs only in the tool's parameters) is
+    not searched as well."""
+    import jaxcal._calibrate as calibrate_module
+
+    text = MOTOMAN.read_text().replace(
+        "point = [0.0, 0.0, 0.25]", "alpha = 0.0\nd = 0.01\ntheta = 0.0\nr = 0.25"
+    )
+    assert "d = 0.01" in text
+    (tmp_path / "polar.toml").write_text(text)
+    nominal = jaxcal.load_robot(tmp_path / "polar.toml")
+    rng = np.random.default_rng(12)
+    real = jaxcal.perturb(nominal, jaxcal.ErrorScale(2e-3, 2e-3, 0.0), rng)
+    noise = jaxcal.Noise(sensor=3e-4, joints=2e-5)
+    tables = ((0.95, 0.0, 0.30), (0.0, 0.85, 0.50), (0.10, -0.85, 0.10))
+    joints = [
+        jaxcal.patch_touches(real, jaxcal.Plane((0.0, 0.0, 1.0), c[2]), c, 0.28, 60, rng, noise)
+        for c in tables
+    ]
+    data = jaxcal.Dataset(
+        "plane-unknown", np.concatenate(joints), np.zeros((180, 0)), np.repeat([1, 2, 3], 60)
+    )
+    term = jaxcal.get_method("plane-unknown").build_term(nominal, data, jaxcal.Context())
+    attempts = []
+    original = calibrate_module._calibrate_robot
+
+    def counted(robot, terms, **settings):
+        attempts.append(robot.parameter_names)
+        return original(robot, terms, **settings)
+
+    monkeypatch.setattr(calibrate_module, "_calibrate_robot", counted)
+    result = jaxcal.calibrate(nominal, term)
+    assert result.status == "implausible", result.message
+    assert result.tool_form == "file" and len(attempts) == 1
+    named = [e["name"] for e in result.implausible]
+    assert named and not any(n.endswith("7") for n in named)
+    for name in named:
+        assert name[0] in "dr" and abs(result.robot.param(name) - real.param(name)) > 0.05
