@@ -38,7 +38,6 @@ from ._outliers import (
     configuration_size,
     gross_outliers,
     outliers_among_all,
-    sizes_about_medians,
 )
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
@@ -60,6 +59,7 @@ from ._solvers import (
     condition_bound,
     normal_equations_limit,
 )
+from ._validate import point_screen
 
 IMPLAUSIBLE = "implausible"
 DEGENERATE = "degenerate"
@@ -600,21 +600,21 @@ def _configuration_sizes(problem: Problem, x) -> list[np.ndarray]:
     return [configuration_size(*parts) for parts in _sizes_at(problem, x)]
 
 
-def _screened_points(problem: Problem, rows: np.ndarray, base_weights) -> list[np.ndarray]:
-    """Per term, the point data's configurations far from their point at the start: rows
-    ``rows`` (`_data_rows` at the nominal robot: each terminal point minus its group's mean)
-    about the group's median (`sizes_about_medians`), then the rule of `gross_outliers`.
-    Other terms: none."""
-    sizes, cursor = [], 0
-    for term, base in zip(problem.terms, base_weights, strict=True):
-        block = rows[cursor : cursor + term.n_configs * term.rows_per_config]
-        cursor += term.n_rows
+def _screened_points(problem: Problem, x0) -> list[np.ndarray]:
+    """Per term, the point data's configurations far from their point at the start (the
+    nominal robot): beyond the rule of `gross_outliers` about the group's median, or nearer
+    another point than their own (`point_screen`). Other terms: none."""
+    _, params = problem.split(x0)
+    sizes, also = [], []
+    for term in problem.terms:
         if term.method != "point":
             sizes.append(np.zeros(term.n_configs))
+            also.append(None)
             continue
-        block = block.reshape(term.n_configs, -1) / np.maximum(np.asarray(base), 1e-300)[:, None]
-        sizes.append(sizes_about_medians(term, block))
-    masks, _ = outliers_among_all(problem.terms, sizes)
+        size, filed = point_screen(problem.structure, params, term)
+        sizes.append(size)
+        also.append(filed)
+    masks, _ = outliers_among_all(problem.terms, sizes, also)
     return masks
 
 
@@ -1065,7 +1065,7 @@ def _calibrate_robot(
     if outliers == "reject":
         # Point data are screened at the start too: a row recorded under another point's id
         # can drag the first fit into a valley where nothing looks like an outlier.
-        screened = _screened_points(problem, data0, base_weights)
+        screened = _screened_points(problem, x0)
         base_weights = _without(own_weights, screened)
         m, dof = m_all - _rows_of(screened, problem), dof_all - _rows_of(screened, problem)
 

@@ -261,6 +261,14 @@ def terminal_points(structure: RobotStructure, params, term: Term):
     return terminal_xyz(structure, params, term.joints.T, _tools_arg(structure, term))
 
 
+@partial(jax.jit, static_argnums=0)
+def points_and_means(structure, params, term: Term):
+    """A point term's terminal points (n_configs, 3) and its fitted points, the group means
+    (n_labels, 3): one compiled program, where the eager DGM compiled each of its operations."""
+    coords = terminal_points(structure, params, term)
+    return jnp.stack(coords, axis=1), jnp.stack(_group_means(term, coords), axis=1)
+
+
 def _group_sums(term: Term, values):
     """Per point group, the sum of ``values`` over its configurations: (n_labels,)."""
     if term.group_size:

@@ -29,18 +29,38 @@ OUTLIER_LABEL_KEEP = 3
 # 4 x, one in 150 and a wasted refit on most touch files); two position rows 20 mm off among
 # 36 IRB 120 configurations sit at 6.6-6.8 x after the fit they bend.
 TRIAL_RATIO = 5.0
+# A point-data configuration beyond WRONG_ID_RATIO x the median from its own point's median
+# and WRONG_ID_FACTOR x nearer another point's median was recorded under the other point's
+# id. At the nominal robot its size is only a few times the median (the nominal's own errors
+# spread every group), so the OUTLIER_RATIO bound misses it, and the first fit bends to it.
+# Measured: MUKCa panda_7 `left`, six seatings in socket 1 filed under socket 0, at 5.8-6.6 x
+# the nominal's 9 mm median and 3-7 mm from socket 1's median (52-59 mm from their own);
+# every other row there within 2 x its median and 2.6 x nearer its own socket. Over all 25
+# recordings of seven Pandas at the nominal robot no other row meets both conditions: sizes
+# reach 5.3 x the median (panda_2 `mid_left`, twice as near its own socket as the other), and
+# one row is 2.85 x nearer the other socket (panda_1_with_sensor `front`, whose ball sits
+# 35 mm beyond nominal) at 2.0 x the median. A row of the right point needs both far out
+# towards another point (a gap G away: more than G / 1.4 from its own) and 3 x the median,
+# 4.6 sigma of a Gaussian 3-D spread.
+WRONG_ID_RATIO = 3.0
+WRONG_ID_FACTOR = 2.5
 
 
-def gross_outliers(terms, sizes, kept_masks, ratio: float = OUTLIER_RATIO):
+def gross_outliers(terms, sizes, kept_masks, ratio: float = OUTLIER_RATIO, also=None):
     """Per term, a mask of its gross outliers among its configurations' ``sizes`` (beyond
-    ``ratio`` x the median taken over ``kept_masks`` and configurations of positive weight);
-    and per term that median."""
+    ``ratio`` x the median taken over ``kept_masks`` and configurations of positive weight,
+    or marked in ``also``: per term a mask, e.g. `filed_under_another_point`); and per term
+    that median. The caps (each label keeps OUTLIER_LABEL_KEEP, at most OUTLIER_MAX_SHARE)
+    apply to both."""
     masks, medians = [], []
-    for term, size, keep in zip(terms, sizes, kept_masks, strict=True):
+    also = also if also is not None else [None] * len(terms)
+    for term, size, keep, extra in zip(terms, sizes, kept_masks, also, strict=True):
         weighted = np.asarray(term.weight) > 0
         counted = keep & weighted
         median = float(np.median(size[counted])) if counted.any() else 0.0
         out = weighted & (size > max(ratio * median, OUTLIER_FLOOR))
+        if extra is not None:
+            out |= weighted & extra
         labels = np.asarray(term.labels)
         for label in np.unique(labels):
             own = labels == label
@@ -60,9 +80,27 @@ def configuration_size(size, rotation) -> np.ndarray:
     return size if rotation is None else np.hypot(size, np.asarray(rotation))
 
 
-def outliers_among_all(terms, sizes):
+def outliers_among_all(terms, sizes, also=None):
     """`gross_outliers` with every configuration counted in the median."""
-    return gross_outliers(terms, sizes, [np.ones(t.n_configs, dtype=bool) for t in terms])
+    kept = [np.ones(t.n_configs, dtype=bool) for t in terms]
+    return gross_outliers(terms, sizes, kept, also=also)
+
+
+def filed_under_another_point(term, points: np.ndarray) -> np.ndarray:
+    """Point data: a mask of the configurations recorded under another point's id, at
+    terminal points ``points`` (n_configs, 3): beyond WRONG_ID_RATIO x the median from their
+    own point's coordinate-wise median and WRONG_ID_FACTOR x nearer another point's (see
+    WRONG_ID_FACTOR). None of them when the term has a single point."""
+    labels = np.asarray(term.labels)
+    if term.n_labels < 2:
+        return np.zeros(len(labels), dtype=bool)
+    medians = np.stack([np.median(points[labels == k], axis=0) for k in range(term.n_labels)])
+    distance = np.linalg.norm(points[:, None, :] - medians[None, :, :], axis=2)
+    rows = np.arange(len(labels))
+    own = distance[rows, labels].copy()
+    distance[rows, labels] = np.inf
+    nearest_other = distance.min(axis=1)
+    return (own > WRONG_ID_RATIO * np.median(own)) & (WRONG_ID_FACTOR * nearest_other < own)
 
 
 def sizes_about_medians(term, points: np.ndarray) -> np.ndarray:

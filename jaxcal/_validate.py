@@ -20,8 +20,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._host import device_array, with_entries
-from ._measurements import PLANE, POINT, Term, _group_means, configuration_sizes, terminal_points
-from ._outliers import configuration_size, outliers_among_all, sizes_about_medians
+from ._measurements import (
+    PLANE,
+    POINT,
+    Term,
+    configuration_sizes,
+    points_and_means,
+    terminal_points,
+)
+from ._outliers import (
+    configuration_size,
+    filed_under_another_point,
+    outliers_among_all,
+    sizes_about_medians,
+)
 from ._planes import chart_unknown_names, chart_unknowns, tls_plane
 from ._problem import Problem, solve_base
 from ._robot import Robot
@@ -157,27 +169,28 @@ def validate(robot: Robot, terms, unknowns=None, method: str | None = None) -> d
     return doc
 
 
-@partial(jax.jit, static_argnums=0)
-def _points_and_means(structure, params, term: Term):
-    """A point term's terminal points (n_configs, 3) and its fitted points, the group means
-    (n_labels, 3): one compiled program, where the eager DGM compiled each of its operations."""
-    coords = terminal_points(structure, params, term)
-    return jnp.stack(coords, axis=1), jnp.stack(_group_means(term, coords), axis=1)
+def point_screen(structure, params, term: Term) -> tuple[np.ndarray, np.ndarray]:
+    """A point term's configurations at these parameters as the gross-outlier rules see them:
+    their sizes about their group's median (`sizes_about_medians`) and the mask of those
+    recorded under another point's id (`filed_under_another_point`)."""
+    points = np.asarray(points_and_means(structure, params, term)[0])
+    return sizes_about_medians(term, points), filed_under_another_point(term, points)
 
 
 def suspect_rows(robot: Robot, terms, sizes) -> list[dict]:
     """The configurations beyond the gross-outlier bound at this robot (`_outliers`), named,
     not left out: the figures above count every row. Point data are measured about each group's
-    median (a mislabeled row drags the mean the figures use); other data by their sizes."""
-    measured = [
-        sizes_about_medians(
-            term, np.asarray(_points_and_means(robot.structure, robot.params, term)[0])
-        )
-        if term.method == POINT
-        else configuration_size(*parts)
-        for term, parts in zip(terms, sizes, strict=True)
-    ]
-    masks, medians = outliers_among_all(terms, measured)
+    median (a mislabeled row drags the mean the figures use), and a row nearer another point
+    than its own is named too; other data by their sizes."""
+    measured, also = [], []
+    for term, parts in zip(terms, sizes, strict=True):
+        if term.method == POINT:
+            size, filed = point_screen(robot.structure, robot.params, term)
+        else:
+            size, filed = configuration_size(*parts), None
+        measured.append(size)
+        also.append(filed)
+    masks, medians = outliers_among_all(terms, measured, also)
     return [
         {"term": t, "configuration": int(i), "size": float(measured[t][i]), "median": medians[t]}
         for t, mask in enumerate(masks)
@@ -192,7 +205,7 @@ def point_distances(robot: Robot, terms) -> list[dict]:
     for term in terms:
         if term.method != POINT or not term.pairs:
             continue
-        means = np.asarray(_points_and_means(robot.structure, robot.params, term)[1])
+        means = np.asarray(points_and_means(robot.structure, robot.params, term)[1])
         for (a, b), length in zip(term.pairs, np.asarray(term.lengths), strict=True):
             gap = float(np.linalg.norm(means[a] - means[b]))
             out.append(

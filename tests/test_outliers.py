@@ -207,6 +207,53 @@ def test_a_measured_mislabeled_stretch_is_rejected():
     assert jaxcal.validate(kept.robot, term("right.csv"))["mean"] > 3e-3
 
 
+def test_the_measured_mislabeled_stretch_is_screened_at_the_start_with_any_prior():
+    """The same panda_7 `left` recording without a prior, and with a looser one (5 mm /
+    10 mrad): at the nominal robot the six rows sit only 5.8-6.6 x the 9 mm median from
+    socket 0 (below the 8 x bound), and the first fit bent to them (no prior: implausible at
+    5.6 mm RMS, nothing rejected; 5 mm / 10 mrad: converged 10 mm off on `right`). They lie
+    3-7 mm from socket 1's median, so the start screens them as filed under the wrong id:
+    rejected, and the other position is predicted as with the documented prior."""
+    robot, term = mukca_terms("mukca_panda7")
+    for prior in (None, jaxcal.PriorSpec(length=5e-3, angle=1e-2)):
+        result = jaxcal.calibrate(robot, term("left.csv"), prior=prior)
+        assert result.status == "converged", result.message
+        assert [r["configuration"] for r in result.rejected] == list(range(30, 36))
+        held = jaxcal.validate(result.robot, term("right.csv"))
+        assert held["mean"] < 0.5e-3 and abs(held["point_distances"][0]["distance"] - 0.05) < 2e-4
+    # validate names them at the nominal robot too (its figures still count them).
+    nominal = jaxcal.validate(robot, term("left.csv"))
+    assert [o["configuration"] for o in nominal["outliers"]] == list(range(30, 36))
+
+
+def test_rows_filed_under_another_point_are_named_and_right_ones_are_not():
+    """`filed_under_another_point` on constructed clouds (independent truth: which rows were
+    moved): two points 50 mm apart, each cloud spread ~9 mm (a nominal robot's errors); rows
+    of point 1 filed under point 0 are named, rows of point 0 far out in its own cloud (3.5 x
+    its median, but nearer their own point) are not, nor is anything of a single point."""
+    from jaxcal._outliers import filed_under_another_point
+
+    rng = np.random.default_rng(5)
+    centres = np.array([[0.4, 0.1, 0.2], [0.45, 0.1, 0.2]])
+    ids = np.repeat([0, 1], 30)
+    spread = 9e-3 / 1.54  # a 3-D Gaussian's median distance is 1.54 sigma
+    points = centres[ids] + spread * rng.normal(size=(60, 3))
+    points[5] = centres[0] + [0.0, 0.035, 0.0]  # far out in its own cloud, away from point 1
+    moved = np.array([30, 31, 32, 33])
+    filed = ids.copy()
+    filed[moved] = 0
+    joints = np.zeros((60, 6))
+    term = jaxcal.point_term(puma_robot(), joints, filed)
+    named = np.flatnonzero(filed_under_another_point(term, points))
+    assert named.tolist() == moved.tolist()
+    single = jaxcal.point_term(puma_robot(), joints, np.zeros(60, dtype=int))
+    assert not filed_under_another_point(single, points).any()
+
+
+def puma_robot():
+    return jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
+
+
 def test_outliers_a_bent_fit_hides_are_found_on_trial(puma):
     """Two of 36 position measurements 20 mm off (a reflector seen through a reflection):
     with 27 parameters the least-squares fit bends towards them until they sit only ~7 x the
