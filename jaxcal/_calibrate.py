@@ -835,8 +835,10 @@ def calibrate(
             a misread touch; Gaussian noise never gets there) are rejected and the fit redone
             from the start, until the set is stable; those beyond 5 x go on trial (rejected
             if, refitted without them, they stand beyond 8 x); point data are screened at the
-            start too. At most 10% of a term's configurations, each point / plane keeping 3
-            of its own (more is a misfit, and nothing goes). The result's ``rejected`` lists
+            start too, about each point's median and for rows nearer another point than
+            their own (`filed_under_another_point`). At most 10% of a term's
+            configurations, each point / plane keeping 3 of its own (more is a misfit, and
+            nothing goes). The result's ``rejected`` lists
             them; every later step (noise estimate, robust loss, covariance, ``rms_after``)
             uses the rest. ``"keep"``: every row counts.
     Raises:
