@@ -35,9 +35,11 @@ from ._observation import analysis_jacobian
 from ._outliers import (
     OUTLIER_POLICIES,
     TRIAL_RATIO,
+    WRONG_ID_RATIO,
     configuration_size,
     gross_outliers,
     outliers_among_all,
+    sizes_about_medians,
 )
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
@@ -600,20 +602,27 @@ def _configuration_sizes(problem: Problem, x) -> list[np.ndarray]:
     return [configuration_size(*parts) for parts in _sizes_at(problem, x)]
 
 
-def _screened_points(problem: Problem, x0) -> list[np.ndarray]:
+def _screened_points(problem: Problem, x0, rows: np.ndarray, base_weights) -> list[np.ndarray]:
     """Per term, the point data's configurations far from their point at the start (the
-    nominal robot): beyond the rule of `gross_outliers` about the group's median, or nearer
-    another point than their own (`point_screen`). Other terms: none."""
+    nominal robot, x0): rows ``rows`` (`_data_rows` at x0: each terminal point minus its
+    group's mean) about the group's median (`sizes_about_medians`) beyond the rule of
+    `gross_outliers`, or nearer another point than their own (`filed_under_another_point`,
+    which needs the terminal points themselves: evaluated only when some row is beyond its
+    size condition, 0.15 s of compiling saved on clean data). Other terms: none."""
     _, params = problem.split(x0)
-    sizes, also = [], []
-    for term in problem.terms:
+    sizes, also, cursor = [], [], 0
+    for term, base in zip(problem.terms, base_weights, strict=True):
+        block = rows[cursor : cursor + term.n_configs * term.rows_per_config]
+        cursor += term.n_rows
         if term.method != "point":
             sizes.append(np.zeros(term.n_configs))
             also.append(None)
             continue
-        size, filed = point_screen(problem.structure, params, term)
+        block = block.reshape(term.n_configs, -1) / np.maximum(np.asarray(base), 1e-300)[:, None]
+        size = sizes_about_medians(term, block)
         sizes.append(size)
-        also.append(filed)
+        far = term.n_labels > 1 and np.any(size > WRONG_ID_RATIO * np.median(size))
+        also.append(point_screen(problem.structure, params, term)[1] if far else None)
     masks, _ = outliers_among_all(problem.terms, sizes, also)
     return masks
 
@@ -1067,7 +1076,7 @@ def _calibrate_robot(
     if outliers == "reject":
         # Point data are screened at the start too: a row recorded under another point's id
         # can drag the first fit into a valley where nothing looks like an outlier.
-        screened = _screened_points(problem, x0)
+        screened = _screened_points(problem, x0, data0, base_weights)
         base_weights = _without(own_weights, screened)
         m, dof = m_all - _rows_of(screened, problem), dof_all - _rows_of(screened, problem)
 

@@ -50,6 +50,7 @@ from ._kinematics import (
 )
 from ._planes import Plane, chart_geometry, chart_start, chart_unknown_names, tls_plane
 from ._robot import Robot, RobotStructure
+from ._runtime import QUICK_COMPILE
 from ._so3 import exp_entries, left_jacobian_inverse_entries, log_entries
 
 POSITION = "position"
@@ -261,10 +262,11 @@ def terminal_points(structure: RobotStructure, params, term: Term):
     return terminal_xyz(structure, params, term.joints.T, _tools_arg(structure, term))
 
 
-@partial(jax.jit, static_argnums=0)
+@partial(jax.jit, static_argnums=0, compiler_options=QUICK_COMPILE)
 def points_and_means(structure, params, term: Term):
     """A point term's terminal points (n_configs, 3) and its fitted points, the group means
-    (n_labels, 3): one compiled program, where the eager DGM compiled each of its operations."""
+    (n_labels, 3), host-side (the start's screen, `validate`): one program compiled quick,
+    where the eager DGM compiled each of its operations."""
     coords = terminal_points(structure, params, term)
     return jnp.stack(coords, axis=1), jnp.stack(_group_means(term, coords), axis=1)
 
