@@ -226,7 +226,7 @@ def test_the_measured_mislabeled_stretch_is_screened_at_the_start_with_any_prior
     assert [o["configuration"] for o in nominal["outliers"]] == list(range(30, 36))
 
 
-def test_rows_filed_under_another_point_are_named_and_right_ones_are_not():
+def test_rows_filed_under_another_point_are_named_and_right_ones_are_not(puma):
     """`filed_under_another_point` on constructed clouds (independent truth: which rows were
     moved): two points 50 mm apart, each cloud spread ~9 mm (a nominal robot's errors); rows
     of point 1 filed under point 0 are named, rows of point 0 far out in its own cloud (3.5 x
@@ -243,15 +243,11 @@ def test_rows_filed_under_another_point_are_named_and_right_ones_are_not():
     filed = ids.copy()
     filed[moved] = 0
     joints = np.zeros((60, 6))
-    term = jaxcal.point_term(puma_robot(), joints, filed)
+    term = jaxcal.point_term(puma, joints, filed)
     named = np.flatnonzero(filed_under_another_point(term, points))
     assert named.tolist() == moved.tolist()
-    single = jaxcal.point_term(puma_robot(), joints, np.zeros(60, dtype=int))
+    single = jaxcal.point_term(puma, joints, np.zeros(60, dtype=int))
     assert not filed_under_another_point(single, points).any()
-
-
-def puma_robot():
-    return jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
 
 
 def test_outliers_a_bent_fit_hides_are_found_on_trial(puma):
