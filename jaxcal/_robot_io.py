@@ -33,6 +33,7 @@ from ._robot import (
     default_range,
     parameter_kind,
 )
+from ._runtime import require_x64
 
 _TOP_KEYS = ("name", "angle_unit", "gains", "base", "joint", "tool", "prior", "urdf")
 _BASE_KEYS = ("theta", "r", "xyz", "rpy")
@@ -197,6 +198,9 @@ def robot_from_dict(doc: dict[str, Any], source: str = "robot") -> Robot:
     (Hayati's parameter; for j = 1 the axis before is z0), unless the joint table says
     ``parallel = false``; ``parallel = true`` or a given ``beta`` forces one.
     """
+    # Refused in float32, not rounded: a robot read with float64 off keeps float32 values
+    # (3e-8 m on a 1 m link) after float64 is turned on, and calibrates them silently.
+    require_x64("loading a robot")
     _check_keys(doc, _TOP_KEYS, "the top level", source)
     name = doc.get("name", "robot")
     if not isinstance(name, str):

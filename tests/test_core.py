@@ -102,11 +102,20 @@ def test_import_has_no_side_effects():
 
 
 def test_float32_gives_a_clear_message():
+    """Loading a robot and calibrating each refuse float32 with the fix, instead of rounding
+    the robot's values to float32 (which would stay rounded after float64 is turned on)."""
     done = _run_python(
         """
-        import numpy as np, jaxcal
-        robot = jaxcal.load_robot(jaxcal.bundled_robot_path("puma560"))
+        import jax, numpy as np, jaxcal
+        path = jaxcal.bundled_robot_path("puma560")
+        try:
+            jaxcal.load_robot(path)
+        except ValueError as err:
+            print("ValueError:", err)
+        jax.config.update("jax_enable_x64", True)
+        robot = jaxcal.load_robot(path)
         term = jaxcal.position_term(robot, np.zeros((40, 6)), np.zeros((40, 3)))
+        jax.config.update("jax_enable_x64", False)
         try:
             jaxcal.calibrate(robot, term)
         except ValueError as err:
@@ -114,8 +123,10 @@ def test_float32_gives_a_clear_message():
         """
     )
     assert done.returncode == 0, done.stderr
-    assert "ValueError: calibrate needs float64" in done.stdout
-    assert "configure_runtime" in done.stdout
+    loading, calibrating = done.stdout.splitlines()
+    assert loading.startswith("ValueError: loading a robot needs float64")
+    assert calibrating.startswith("ValueError: calibrate needs float64")
+    assert "configure_runtime" in loading and "configure_runtime" in calibrating
 
 
 def test_renaming_a_robot_or_its_ranges_does_not_recompile(puma, sample_joints):
