@@ -35,8 +35,8 @@ from ._observation import analysis_jacobian
 from ._outliers import (
     OUTLIER_POLICIES,
     TRIAL_RATIO,
-    WRONG_ID_RATIO,
     configuration_size,
+    far_from_own_point,
     gross_outliers,
     outliers_among_all,
     sizes_about_medians,
@@ -621,7 +621,7 @@ def _screened_points(problem: Problem, x0, rows: np.ndarray, base_weights) -> li
         block = block.reshape(term.n_configs, -1) / np.maximum(np.asarray(base), 1e-300)[:, None]
         size = sizes_about_medians(term, block)
         sizes.append(size)
-        far = term.n_labels > 1 and np.any(size > WRONG_ID_RATIO * np.median(size))
+        far = term.n_labels > 1 and bool(np.any(far_from_own_point(size)))
         also.append(point_screen(problem.structure, params, term)[1] if far else None)
     masks, _ = outliers_among_all(problem.terms, sizes, also)
     return masks

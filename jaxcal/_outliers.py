@@ -86,6 +86,14 @@ def outliers_among_all(terms, sizes, also=None):
     return gross_outliers(terms, sizes, kept, also=also)
 
 
+def far_from_own_point(own: np.ndarray) -> np.ndarray:
+    """The wrong-id screen's size condition: configurations whose distance ``own`` from their
+    own point's median is beyond WRONG_ID_RATIO x the median distance (what
+    `filed_under_another_point` tests first; callers use it to skip the terminal points on
+    clean data)."""
+    return own > WRONG_ID_RATIO * np.median(own)
+
+
 def filed_under_another_point(term, points: np.ndarray) -> np.ndarray:
     """Point data: a mask of the configurations recorded under another point's id, at
     terminal points ``points`` (n_configs, 3): beyond WRONG_ID_RATIO x the median from their
@@ -100,7 +108,7 @@ def filed_under_another_point(term, points: np.ndarray) -> np.ndarray:
     own = distance[rows, labels].copy()
     distance[rows, labels] = np.inf
     nearest_other = distance.min(axis=1)
-    return (own > WRONG_ID_RATIO * np.median(own)) & (WRONG_ID_FACTOR * nearest_other < own)
+    return far_from_own_point(own) & (WRONG_ID_FACTOR * nearest_other < own)
 
 
 def sizes_about_medians(term, points: np.ndarray) -> np.ndarray:
