@@ -8,8 +8,8 @@ observation matrix W of dY = W dX by `jax.jacfwd` of each method's residual, ide
 Importing jaxcal changes nothing in your process. Identification needs float64: call
 `jaxcal.configure_runtime()` first (float64, the XLA CPU flags and BLAS threads measured to
 matter, and JAX's persistent compilation cache), or at least
-``jax.config.update("jax_enable_x64", True)``; entry points that identify parameters say so
-when float64 is off.
+``jax.config.update("jax_enable_x64", True)``; loading a robot and the entry points that
+identify parameters say so when float64 is off.
 """
 
 from ._bundled import bundled_robot_path as bundled_robot_path
