@@ -52,8 +52,14 @@ def positive(value: float, option: str) -> None:
         raise UsageError(f"{option} {value} must be a positive finite number")
 
 
-def names_list(text: str | None):
-    return [p.strip() for p in text.split(",") if p.strip()] if text else None
+def names_list(text: str | None, option: str = "--prefer"):
+    """Comma-separated names (None: the option was not given); given but empty is an error."""
+    if text is None:
+        return None
+    names = [p.strip() for p in text.split(",") if p.strip()]
+    if not names:
+        raise ValueError(f"{option} {text!r} names nothing; give comma-separated names")
+    return names
 
 
 def check_outputs(inputs: list[str], outputs: list[str | None], force: bool) -> None:

@@ -202,6 +202,10 @@ class Plausibility:
             if not (math.isfinite(number) and number > 0):
                 raise ValueError(f"--plausible {key}={value}: give a positive number")
             values[key] = number
+        if not values:
+            raise ValueError(
+                "--plausible is empty: give off, or length=L,angle=A (also gain=G, sigmas=K)"
+            )
         return cls(**values)
 
     def bound(self, name: str, prior_sigma: float | None) -> float:

@@ -75,7 +75,7 @@ def _options_fit_methods(args, methods) -> None:
         raise UsageError(f"--plane is for the plane methods; {used} touches no plane")
     if getattr(args, "distance", None) and "point" not in methods:
         raise UsageError(f"--distance is for point data (--method point); {used} has no point ids")
-    if getattr(args, "anchor", None) and "distance" not in methods:
+    if getattr(args, "anchor", None) is not None and "distance" not in methods:
         raise UsageError(f"--anchor is for the distance method; {used} has no anchor")
 
 
@@ -83,7 +83,7 @@ def _context(args, n_generic_planes: int = 1, methods=None):
     from ._methods import Context
 
     anchor = None
-    if getattr(args, "anchor", None):
+    if getattr(args, "anchor", None) is not None:
         values = floats(args.anchor, "--anchor", (3, 4))
         anchor = tuple(values + [0.0] * (4 - len(values)))
     context = Context(
@@ -241,7 +241,7 @@ def _load_terms(args, robot, method_names_files, context):
 def _prior(args):
     from ._priors import PriorSpec
 
-    if not args.prior:
+    if args.prior is None:  # an empty --prior '' is an error of its own (PriorSpec.parse)
         return None
     try:
         return PriorSpec.parse(args.prior)
@@ -602,8 +602,8 @@ def cmd_simulate(args) -> int:
         joints=args.joint_noise,
     )
     tools = None
-    if args.tools:
-        tools = [robot.structure.tool_index(t) for t in names_list(args.tools)]
+    if args.tools is not None:
+        tools = [robot.structure.tool_index(t) for t in names_list(args.tools, "--tools")]
     elif robot.structure.n_tools > 1:
         tools = list(range(robot.structure.n_tools))
     context = _context(args)

@@ -495,6 +495,9 @@ def position_file(tmp_path_factory, puma):
     [
         (["--prior", "length"], "not KEY=SIGMA"),
         (["--prior", "length=-1"], "positive"),
+        (["--prior", ""], "--prior is empty"),
+        (["--plausible", ""], "--plausible is empty"),
+        (["--prefer", " , "], "--prefer ' , ' names nothing"),
         (["--prior", "lenght=0.001"], "prior names unknown parameter 'lenght'"),
         (["--noise", "-1"], "--noise"),
         (["--plausible", "often"], "--plausible"),
