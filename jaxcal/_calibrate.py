@@ -44,10 +44,13 @@ from ._outliers import (
 from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_patterns
 from ._problem import Prior, Problem, solve_base
 from ._robot import (
+    BASE_LEVER_TOL,
     TOOL_POINT,
     Robot,
+    kk_base_lever,
     parameter_kind,
     point_form_jacobian,
+    with_general_base,
     with_point_tools,
     with_tool_points_of,
 )
@@ -386,6 +389,7 @@ class CalibrationResult:
     plausibility: Plausibility | None = None
     row_scale: float = 1.0
     tool_form: str = "file"
+    base_form: str = "file"
     strategy: str = "plain"
     search: dict | None = None
     moved_non_identifiable: tuple = ()
@@ -512,6 +516,7 @@ class CalibrationResult:
             "anchors": self.anchors(),
             "tools": [t for t in tools if t] if any(tools) else [],
             "tool_form": self.tool_form,
+            "base_form": self.base_form,
             "strategy": self.strategy,
             "search": dict(self.search) if self.search is not None else None,
             "moved_non_identifiable": list(self.moved_non_identifiable),
@@ -777,6 +782,33 @@ def point_form_analysis(
     )
 
 
+SENSOR_KINDS = (POSE, "position")  # data in a sensor's frame: they see the base frame
+# Names of the KK base that a user's pattern, preference or prior may mean in the file form.
+_KK_BASE_NAMES = ("theta0", "r0")
+GENERAL_BASE_NOTE = (
+    "base identified as a general frame, [base] xyz/rpy: the file's KK base puts joint 1's "
+    "axis on z0 (or within 1 cm of it), where no base parameter moves the axis sideways"
+)
+
+
+def uses_general_base(robot: Robot, terms, patterns=(), prior=None) -> bool:
+    """Whether `calibrate` identifies the base as a general frame (`with_general_base`, the
+    regular form of INTERFACE.md section 7): some term measures in a sensor's frame
+    (position, pose), the file's KK base is singular there (`kk_base_lever` below
+    BASE_LEVER_TOL: a registration off sideways is not representable), and no pattern,
+    preference or per-parameter prior names theta0 or r0 (the file form's own names)."""
+    if not any(t.method in SENSOR_KINDS for t in terms):
+        return False
+    if kk_base_lever(robot) >= BASE_LEVER_TOL:
+        return False
+    named = set(PriorSpec.from_table(robot.info.prior).per_parameter)
+    if isinstance(prior, dict):
+        prior = PriorSpec.from_table(prior)
+    if prior is not None:
+        named |= set(prior.per_parameter)
+    return not any(fnmatch.fnmatchcase(n, p) for n in _KK_BASE_NAMES for p in [*patterns, *named])
+
+
 def calibrate(
     robot: Robot,
     terms: Term | list[Term] | tuple[Term, ...],
@@ -795,6 +827,7 @@ def calibrate(
     regular_tools: bool = True,
     strategy: str = "robust",
     outliers: str = "reject",
+    regular_base: bool = True,
 ) -> CalibrationResult:
     """Identify the robot's base parameters (and unknown planes, anchors) from data terms.
 
@@ -839,6 +872,14 @@ def calibrate(
             with restarts, a change of representative back to the base set, a polish); the
             plain solve elsewhere. ``"plain"``: Levenberg-Marquardt / Gauss-Newton over the
             base set from the nominal robot, nothing else.
+        regular_base: with position or pose data (a sensor's frame) and a KK base that puts
+            joint 1's axis on z0 (`uses_general_base`), identify the base as the general
+            frame of the same transform (`with_general_base`: ``[base] xyz/rpy``, the regular
+            form of INTERFACE.md section 7, where the KK base cannot move joint 1's axis
+            sideways: a tracker frame's registration is then not representable). The
+            calibrated robot has the general base, joint 1's parameters are regrouped into
+            it, and ``base_form`` says "general". Not applied when ``identifiability`` is
+            given or ``free``, ``fix``, ``prefer`` or a per-parameter prior names theta0 or r0.
         outliers: ``"reject"`` (default): after the fit, configurations whose deletion
             residual exceeds 8 x the median of their term's (`_outliers`: a mislabeled point,
             a misread touch; Gaussian noise never gets there) are rejected and the fit redone
@@ -858,6 +899,18 @@ def calibrate(
     if isinstance(terms, Term):
         terms = (terms,)
     terms = tuple(terms)
+    patterns = split_patterns(free) + split_patterns(fix) + list(prefer or ())
+    general = regular_base and identifiability is None
+    if general and uses_general_base(robot, terms, patterns, prior):
+        result = calibrate(
+            with_general_base(robot), terms, solver=solver, options=options, prefer=prefer,
+            seed=seed, loss=loss, allow_weak_data=allow_weak_data, free=free, fix=fix,
+            prior=prior, noise=noise, plausible=plausible, regular_tools=regular_tools,
+            strategy=strategy, outliers=outliers, regular_base=False,
+        )  # fmt: skip
+        return dataclasses.replace(
+            result, base_form="general", message=f"{result.message} ({GENERAL_BASE_NOTE})"
+        )
     settings = dict(
         solver=solver, options=options, prefer=prefer, seed=seed, loss=loss,
         allow_weak_data=allow_weak_data, free=free, fix=fix, noise=noise, plausible=plausible,
@@ -865,7 +918,6 @@ def calibrate(
     )  # fmt: skip
     regular = with_point_tools(robot)
     tool_names = sorted(set(robot.parameter_names) - set(regular.parameter_names))
-    patterns = split_patterns(free) + split_patterns(fix) + list(prefer or ())
     names_tool = any(fnmatch.fnmatchcase(n, p) for n in tool_names for p in patterns)
     can_regularise = (
         regular_tools

@@ -473,6 +473,82 @@ def _tool_indices(structure: RobotStructure, k: int) -> list[int]:
     return [structure.index[f"{kind}{t}{suffix}"] for kind in tool.parameter_kinds()]
 
 
+# The KK base (theta0, r0 and joint 1's beta, alpha, d, theta, r) moves frame 1 rigidly in
+# every direction only where joint 1's axis stands off z0 or at an angle to it: with the axis
+# on z0 (alpha1 = beta1 = 0, d1 = 0, the usual convention) theta0 and theta1 are one rotation
+# and nothing moves the axis sideways, and with the axis BASE_LEVER_TOL from that, a sideways
+# millimetre needs angles of 1 mm / lever. Measured on the IRB 120 with its base frame at
+# identity in a tracker frame 0.9 m off: 0.70 mm RMS left (0.13 mm with the general base).
+BASE_LEVER_TOL = 1e-2  # m: smallest singular value of the base's rigid motions (rad x 1 m)
+
+
+def _kk_frame_one(values) -> np.ndarray:
+    """World to frame 1 at q1 = 0 (4 x 4) of a KK base: Rz(theta0) Tz(r0) [Ry(beta1)]
+    Rx(alpha1) Tx(d1) Rz(theta1) Tz(r1), ``values`` by those names (beta1 optional)."""
+
+    def rot(axis, angle):
+        c, s = math.cos(angle), math.sin(angle)
+        i, j = [(1, 2), (2, 0), (0, 1)][axis]
+        out = np.eye(4)
+        out[i, i], out[i, j], out[j, i], out[j, j] = c, -s, s, c
+        return out
+
+    def trans(axis, length):
+        out = np.eye(4)
+        out[axis, 3] = length
+        return out
+
+    v = values
+    return (
+        rot(2, v["theta0"]) @ trans(2, v["r0"]) @ rot(1, v.get("beta1", 0.0))
+        @ rot(0, v["alpha1"]) @ trans(0, v["d1"]) @ rot(2, v["theta1"]) @ trans(2, v["r1"])
+    )  # fmt: skip
+
+
+def kk_base_lever(robot: Robot) -> float:
+    """How well a KK base moves frame 1 in every rigid direction: the sixth singular value of
+    the spatial twists (rotation in rad, translation in m) that its parameters theta0, r0,
+    beta1, alpha1, d1, theta1, r1 give frame 1 (central differences). 0 when joint 1's axis
+    lies on z0; about d1 when the axes are parallel d1 apart. inf for a general base."""
+    structure = robot.structure
+    if structure.base != BASE_KK:
+        return math.inf
+    names = ["theta0", "r0", "beta1", "alpha1", "d1", "theta1", "r1"]
+    names = [n for n in names if n in structure.index]
+    values = {n: float(robot.params[structure.index[n]]) for n in names}
+    frame = _kk_frame_one(values)
+    twists, h = [], 1e-6
+    for name in names:
+        up, down = dict(values), dict(values)
+        up[name] += h
+        down[name] -= h
+        delta = (_kk_frame_one(up) - _kk_frame_one(down)) / (2 * h)
+        spin = delta[:3, :3] @ frame[:3, :3].T
+        omega = np.array([spin[2, 1], spin[0, 2], spin[1, 0]])
+        velocity = delta[:3, 3] - np.cross(omega, frame[:3, 3])
+        twists.append(np.concatenate([omega, velocity]))
+    singular = np.linalg.svd(np.array(twists).T, compute_uv=False)
+    return float(singular[5]) if len(singular) >= 6 else 0.0
+
+
+def with_general_base(robot: Robot) -> Robot:
+    """The same robot with a KK base (theta0, r0) written as the general frame (INTERFACE.md
+    section 7): xyz = (0, 0, r0), rpy = (0, 0, theta0), exactly the same transform
+    (Tz(r0) Rz(theta0) = Rz(theta0) Tz(r0)); joint 1 unchanged. The file's prior entries
+    for theta0 and r0 become base.yaw's and base.z's. A general base is returned as is."""
+    structure = robot.structure
+    if structure.base != BASE_KK:
+        return robot
+    general = dataclasses.replace(structure, base=BASE_FRAME)
+    values = np.asarray(robot.params)
+    theta0, r0 = values[structure.index["theta0"]], values[structure.index["r0"]]
+    params = np.concatenate([[0.0, 0.0, r0, 0.0, 0.0, theta0], values[2:]])
+    renamed = {"theta0": "base.yaw", "r0": "base.z"}
+    prior = {renamed.get(k, k): v for k, v in robot.info.prior.items()}
+    info = dataclasses.replace(robot.info, prior=prior)
+    return Robot(general, jnp.asarray(params, dtype=jnp.float64), info)
+
+
 def with_point_tools(robot: Robot) -> Robot:
     """The same robot with every tool given as its terminal point (x, y, z in frame n).
 

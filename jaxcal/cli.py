@@ -153,6 +153,15 @@ def cmd_identifiable(args) -> int:
     if points is not None:
         doc["tool_form"] = "point"
         doc["point_form"] = points.to_json(args.method)
+    general = None
+    if not (args.free or args.fix or args.prefer):
+        from ._calibrate import uses_general_base
+        from ._robot import with_general_base
+
+        if uses_general_base(robot, template.terms):
+            general = _analysis(with_general_base(robot), method, context, args)[1]
+            doc["base_form"] = "general"
+            doc["general_base"] = general.to_json(args.method)
     scale_note = None
     if context.distances:
         plain = _analysis(robot, method, dataclasses.replace(context, distances={}), args, fixed)[1]
@@ -198,6 +207,14 @@ def cmd_identifiable(args) -> int:
             "axis than its nominal |d|; calibrate identifies the tool as its point (x, y, z in "
             f"frame n) and writes it back in this form. Point form: rank {points.rank}, "
             f"non-identifiable {', '.join(points.non_identifiable) or '-'}"
+        )
+    if general is not None:
+        print(
+            "note: this KK base puts joint 1's axis on z0, where no base parameter moves the "
+            "axis sideways, so a sensor frame's registration is not representable; calibrate "
+            "identifies the base as a general frame ([base] xyz/rpy, the same transform) and "
+            f"writes it so. General base: rank {general.rank}, non-identifiable "
+            f"{', '.join(general.non_identifiable) or '-'}"
         )
     return 0
 
@@ -404,6 +421,10 @@ def _print_calibration(result, report) -> None:
         print(line)
     if report["non_identifiable"]:
         print(f"non-identifiable (kept at nominal): {', '.join(report['non_identifiable'])}")
+    if report.get("base_form") == "general":
+        from ._calibrate import GENERAL_BASE_NOTE
+
+        print(f"note: {GENERAL_BASE_NOTE}; the calibrated file has that base")
     if report.get("fixed"):
         print(f"fixed (--free/--fix): {', '.join(report['fixed'])}")
     for plane in report["planes"]:

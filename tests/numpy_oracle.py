@@ -54,11 +54,19 @@ def factors(values: Mapping[str, float], joint_types: Sequence[str], q) -> list:
     v = dict(values)
     n = len(joint_types)
     q = np.asarray(q, dtype=np.float64)
-    out = [
-        ((("theta0", 1.0),), "rot", "z", v["theta0"]),
-        ((("r0", 1.0),), "trans", "z", v["r0"]),
-        ("frame", 0),
-    ]
+    if "base.x" in v:  # the general base: Trans(xyz) Rz(yaw) Ry(pitch) Rx(roll)
+        out = [((("base.x", 1.0),), "trans", "x", v["base.x"])]
+        out += [((("base.y", 1.0),), "trans", "y", v["base.y"])]
+        out += [((("base.z", 1.0),), "trans", "z", v["base.z"])]
+        out += [((("base.yaw", 1.0),), "rot", "z", v["base.yaw"])]
+        out += [((("base.pitch", 1.0),), "rot", "y", v["base.pitch"])]
+        out += [((("base.roll", 1.0),), "rot", "x", v["base.roll"]), ("frame", 0)]
+    else:
+        out = [
+            ((("theta0", 1.0),), "rot", "z", v["theta0"]),
+            ((("r0", 1.0),), "trans", "z", v["r0"]),
+            ("frame", 0),
+        ]
     for j in range(1, n + 1):
         gain = 1.0 + v.get(f"k{j}", 0.0)
         qj = float(q[j - 1])
@@ -107,11 +115,20 @@ def _walk(values, joint_types, q):
         t = t @ (rot(axis, value) if kind == "rot" else trans(axis, value))
 
 
+def base_frame(v) -> np.ndarray:
+    """World -> frame 0: the general base Trans(xyz) Rz(yaw) Ry(pitch) Rx(roll) where
+    ``v`` has base.x, ..., else the KK base Rot(z, theta0) Trans(z, r0)."""
+    if "base.x" in v:
+        t = trans("x", v["base.x"]) @ trans("y", v["base.y"]) @ trans("z", v["base.z"])
+        return t @ rot("z", v["base.yaw"]) @ rot("y", v["base.pitch"]) @ rot("x", v["base.roll"])
+    return rot("z", v["theta0"]) @ trans("z", v["r0"])
+
+
 def dgm_one(values, joint_types, q) -> np.ndarray:
     """World-to-tool 4x4 transform for one configuration, the contract's product verbatim."""
     v = dict(values)
     q = np.asarray(q, dtype=np.float64)
-    t = rot("z", v["theta0"]) @ trans("z", v["r0"])
+    t = base_frame(v)
     for j, jtype in enumerate(joint_types, start=1):
         gain = 1.0 + v.get(f"k{j}", 0.0)
         theta, r = v[f"theta{j}"], v[f"r{j}"]

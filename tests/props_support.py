@@ -383,7 +383,13 @@ def doc_values(doc: dict) -> dict[str, float]:
         return to_rad(value) if key in _ANGLES else value
 
     base = doc.get("base", {})
-    values = {"theta0": read(base, "theta"), "r0": read(base, "r")}
+    if "xyz" in base:  # a general base frame (a calibrated file may have one)
+        x, y, z = (float(c) for c in base["xyz"])
+        roll, pitch, yaw = (to_rad(float(a)) for a in base.get("rpy", (0.0, 0.0, 0.0)))
+        values = {"base.x": x, "base.y": y, "base.z": z}
+        values.update({"base.roll": roll, "base.pitch": pitch, "base.yaw": yaw})
+    else:
+        values = {"theta0": read(base, "theta"), "r0": read(base, "r")}
     for j, joint in enumerate(doc["joint"], start=1):
         for key in ("beta", "alpha", "d", "theta", "r", "k"):
             values[f"{key}{j}"] = read(joint, key)

@@ -259,12 +259,20 @@ def test_noise_free_calibration_fits_the_true_robot(doc):
     assert report["status"] in STATUSES
     assert_finite_tree(report)
     assert result.converged, result.status
+    # The calibrated robot's own names: a KK base on joint 1's axis comes back as a general
+    # frame (`with_general_base`), which the oracle reads as such.
     calibrated = doc_values(doc)
-    calibrated.update(zip(names, np.asarray(result.robot.params), strict=True))
+    calibrated.update(
+        zip(result.robot.parameter_names, np.asarray(result.robot.params), strict=True)
+    )
     residuals = oracle.dgm(calibrated, types, joints)[:, :3, 3] - measured
     before = oracle.dgm(doc_values(doc), types, joints)[:, :3, 3] - measured
     assert np.max(np.abs(residuals)) < 1e-5 < np.max(np.abs(before))
-    assert math.isclose(result.rms_after, math.sqrt(np.mean(residuals**2)), rel_tol=1e-6)
+    # abs_tol: a fit exact to rounding (a general base leaves no second-order residual) has
+    # RMS ~1e-17 in both programs, whose ratio is noise.
+    assert math.isclose(
+        result.rms_after, math.sqrt(np.mean(residuals**2)), rel_tol=1e-6, abs_tol=1e-12
+    )
     assert math.isclose(result.rms_before, math.sqrt(np.mean(before**2)), rel_tol=1e-9)
 
 

@@ -24,20 +24,6 @@ from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
 # --- an independent FK of the new forms ------------------------------------------------------
 
 
-def _base_frame(v):
-    """World -> frame 0: Trans(xyz) Rz(yaw) Ry(pitch) Rx(roll), or KK's Rz(theta0) Tz(r0)."""
-    if "base.x" in v:
-        t = np.eye(4)
-        t[:3, 3] = [v["base.x"], v["base.y"], v["base.z"]]
-        return (
-            t
-            @ oracle.rot("z", v["base.yaw"])
-            @ oracle.rot("y", v["base.pitch"])
-            @ oracle.rot("x", v["base.roll"])
-        )
-    return oracle.rot("z", v["theta0"]) @ oracle.trans("z", v["r0"])
-
-
 def oracle_points(robot: jaxcal.Robot, q, tool: str) -> np.ndarray:
     """Terminal points of a robot whose tools are points, from the contract's products."""
     v = robot.as_dict()
@@ -45,7 +31,7 @@ def oracle_points(robot: jaxcal.Robot, q, tool: str) -> np.ndarray:
     suffix = f".{tool}" if tool else ""
     out = []
     for row in np.atleast_2d(q):
-        t = _base_frame(v)
+        t = oracle.base_frame(v)
         for j, jtype in enumerate(robot.structure.joint_types, start=1):
             theta, r = v[f"theta{j}"], v[f"r{j}"]
             if jtype == "revolute":

@@ -1,0 +1,142 @@
+"""The general base frame as the regular form of a singular KK base (INTERFACE.md section 7):
+with joint 1's axis on z0, no KK base parameter moves the axis sideways, so position or pose
+data in a sensor frame registered a few millimetres off sideways cannot be fitted; `calibrate`
+identifies the base as the general frame of the same transform instead. Judged against the
+real robot that made the data, on configurations the calibration never saw."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import numpy_oracle as oracle
+import pytest
+from props_support import cli
+
+import jaxcal
+from jaxcal._calibrate import uses_general_base
+from jaxcal._robot import BASE_LEVER_TOL, kk_base_lever, with_general_base
+from jaxcal._simulate import ErrorScale, perturb
+
+
+def _with(robot, **values):
+    params = np.asarray(robot.params).copy()
+    for name, value in values.items():
+        params[robot.structure.index[name]] = value
+    return robot.with_params(params)
+
+
+def _frame_one(v) -> np.ndarray:
+    """World -> frame 1 at q1 = 0 from the contract's products (numpy_oracle's factors)."""
+    return (
+        oracle.base_frame(v)
+        @ oracle.rot("y", v.get("beta1", 0.0))
+        @ oracle.rot("x", v["alpha1"])
+        @ oracle.trans("x", v["d1"])
+        @ oracle.rot("z", v["theta1"])
+        @ oracle.trans("z", v["r1"])
+    )
+
+
+def test_the_general_base_is_the_same_transform(rx90, puma):
+    for robot in (rx90, _with(puma, theta0=0.4, r0=0.3)):
+        general = with_general_base(robot)
+        assert general.structure.base == "frame"
+        np.testing.assert_allclose(
+            _frame_one(general.as_dict()), _frame_one(robot.as_dict()), atol=1e-15
+        )
+        q = np.random.default_rng(1).uniform(-1.0, 1.0, (6, robot.n_joints))
+        np.testing.assert_allclose(
+            np.asarray(jaxcal.terminal_point(general, q)),
+            np.asarray(jaxcal.terminal_point(robot, q)),
+            atol=1e-15,
+        )
+
+
+def test_the_kk_base_lever_in_closed_form(rx90, puma):
+    """Joint 1's axis on z0: theta0 and theta1 give the same twist (lever 0). Parallel axes
+    delta apart: the twists (z, 0) and (z, -delta e_y) of theta0 and theta1 leave a sixth
+    singular value of delta / sqrt(2) for small delta. The PUMA's placed base is regular."""
+    assert kk_base_lever(rx90) == pytest.approx(0.0, abs=1e-9)
+    for delta in (1e-4, 1e-3):
+        assert kk_base_lever(_with(rx90, d1=delta)) == pytest.approx(delta / math.sqrt(2), 1e-3)
+    assert kk_base_lever(puma) > BASE_LEVER_TOL
+    assert kk_base_lever(with_general_base(rx90)) == math.inf
+
+
+@pytest.fixture(scope="module")
+def registered_off_sideways(rx90):
+    """Position data of an RX-90 whose sensor frame is 2 mm / 3 mm / 3 mrad off the file's
+    base (a tracker registration), the arm 0.5 mm / 0.5 mrad off nominal, 1e-5 m noise; and
+    40 configurations it was not fitted to, with the real robot's points."""
+    rng = np.random.default_rng(3)
+    real = perturb(with_general_base(rx90), ErrorScale(5e-4, 5e-4), rng)
+    v = real.as_dict()
+    real = _with(
+        real,
+        **{
+            "base.x": v["base.x"] + 0.002,
+            "base.y": v["base.y"] + 0.003,
+            "base.yaw": v["base.yaw"] + 0.003,
+            "base.roll": v["base.roll"] + 0.001,
+        },
+    )
+    low, high = (np.asarray(b) for b in rx90.joint_bounds())
+    fit, held = rng.uniform(low, high, (80, 6)), rng.uniform(low, high, (40, 6))
+    measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (80, 3))
+    return (
+        jaxcal.position_term(rx90, fit, measured),
+        held,
+        np.asarray(jaxcal.terminal_point(real, held)),
+    )
+
+
+def _held_out_error(robot, held, truth) -> float:
+    return float(
+        np.max(np.linalg.norm(np.asarray(jaxcal.terminal_point(robot, held)) - truth, axis=1))
+    )
+
+
+def test_a_sideways_registration_is_calibrated_with_the_general_base(rx90, registered_off_sideways):
+    term, held, truth = registered_off_sideways
+    assert uses_general_base(rx90, (term,))
+    result = jaxcal.calibrate(rx90, term)
+    assert result.status == "converged" and result.base_form == "general"
+    assert result.robot.structure.base == "frame" and "general frame" in result.message
+    assert result.report("position")["base_form"] == "general"
+    assert _held_out_error(result.robot, held, truth) < 5e-5  # noise 1e-5 m
+    # The file's KK form converges too, to a robot millimetres off the real one: the defect.
+    kk = jaxcal.calibrate(rx90, term, regular_base=False)
+    assert kk.status == "converged" and kk.base_form == "file"
+    assert _held_out_error(kk.robot, held, truth) > 1e-3
+
+
+def test_naming_the_kk_base_keeps_the_file_form(rx90, registered_off_sideways):
+    term, _, _ = registered_off_sideways
+    assert not uses_general_base(rx90, (term,), patterns=["theta0"])
+    assert not uses_general_base(rx90, (term,), prior={"r0": 0.01})
+    assert jaxcal.calibrate(rx90, term, free="theta*,r0").base_form == "file"
+    # Planes and points do not see the base's sideways motion: nothing to regularise.
+    plane = jaxcal.plane_term(rx90, np.zeros((3, 6)), {0: ((0.0, 0.0, 1.0), 0.5)}, True)
+    assert not uses_general_base(rx90, (plane,))
+
+
+def test_the_command_line_says_so_and_writes_the_general_base(
+    tmp_path, rx90, registered_off_sideways
+):
+    term, held, truth = registered_off_sideways
+    data = tmp_path / "pos.csv"
+    jaxcal.save_data(data, rx90, "position", np.asarray(term.joints), np.asarray(term.targets))
+    robot_path = jaxcal.bundled_robot_path("rx90")
+    code, out, _ = cli("identifiable", robot_path, "--method", "position", "--json")
+    doc = json.loads(out)
+    assert code == 0 and doc["base_form"] == "general"
+    assert doc["general_base"]["rank"] == doc["rank"] + 1  # the sideways translation
+    cal, report = tmp_path / "cal.toml", tmp_path / "cal.json"
+    code, _, err = cli("calibrate", robot_path, data, "--method", "position", "--out", cal,
+                       "--report", report)  # fmt: skip
+    assert code == 0, err
+    assert json.loads(report.read_text())["base_form"] == "general"
+    assert "[base]" in cal.read_text() and "xyz = [" in cal.read_text()
+    assert _held_out_error(jaxcal.load_robot(cal), held, truth) < 5e-5
