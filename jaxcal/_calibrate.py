@@ -793,11 +793,13 @@ GENERAL_BASE_NOTE = (
 
 def uses_general_base(robot: Robot, terms, patterns=(), prior=None) -> bool:
     """Whether `calibrate` identifies the base as a general frame (`with_general_base`, the
-    regular form of INTERFACE.md section 7): some term measures in a sensor's frame
+    regular form of INTERFACE.md section 7): every term measures in a sensor's frame
     (position, pose), the file's KK base is singular there (`kk_base_lever` below
     BASE_LEVER_TOL: a registration off sideways is not representable), and no pattern,
-    preference or per-parameter prior names theta0 or r0 (the file form's own names)."""
-    if not any(t.method in SENSOR_KINDS for t in terms):
+    preference or per-parameter prior names theta0 or r0 (the file form's own names). Data
+    mixed with planes or points keep the file's form (its base names), where the planes'
+    or points' unknowns take up much of the base's motion."""
+    if not terms or not all(t.method in SENSOR_KINDS for t in terms):
         return False
     if kk_base_lever(robot) >= BASE_LEVER_TOL:
         return False
@@ -872,7 +874,7 @@ def calibrate(
             with restarts, a change of representative back to the base set, a polish); the
             plain solve elsewhere. ``"plain"``: Levenberg-Marquardt / Gauss-Newton over the
             base set from the nominal robot, nothing else.
-        regular_base: with position or pose data (a sensor's frame) and a KK base that puts
+        regular_base: with position or pose data only (a sensor's frame) and a KK base that puts
             joint 1's axis on z0 (`uses_general_base`), identify the base as the general
             frame of the same transform (`with_general_base`: ``[base] xyz/rpy``, the regular
             form of INTERFACE.md section 7, where the KK base cannot move joint 1's axis

@@ -117,9 +117,10 @@ def test_naming_the_kk_base_keeps_the_file_form(rx90, registered_off_sideways):
     assert not uses_general_base(rx90, (term,), patterns=["theta0"])
     assert not uses_general_base(rx90, (term,), prior={"r0": 0.01})
     assert jaxcal.calibrate(rx90, term, free="theta*,r0").base_form == "file"
-    # Planes and points do not see the base's sideways motion: nothing to regularise.
+    # Planes and points (alone or with sensor data) keep the file's form and its names.
     plane = jaxcal.plane_term(rx90, np.zeros((3, 6)), {0: ((0.0, 0.0, 1.0), 0.5)}, True)
     assert not uses_general_base(rx90, (plane,))
+    assert not uses_general_base(rx90, (term, plane))
 
 
 def test_the_command_line_says_so_and_writes_the_general_base(
