@@ -141,3 +141,28 @@ def test_the_command_line_says_so_and_writes_the_general_base(
     assert json.loads(report.read_text())["base_form"] == "general"
     assert "[base]" in cal.read_text() and "xyz = [" in cal.read_text()
     assert _held_out_error(jaxcal.load_robot(cal), held, truth) < 5e-5
+
+
+def test_a_far_registration_is_named_and_its_suggested_prior_converges(rx90):
+    """A tracker frame 0.4 m and 1 rad from the file's base (the file not registered at all):
+    the registration message names base.* parameters; the --prior it suggests for them
+    converges to the real robot (in the KK form the sideways part is not representable)."""
+    rng = np.random.default_rng(8)
+    general = with_general_base(rx90)
+    v = general.as_dict()
+    real = _with(general, **{"base.x": 0.4, "base.y": -0.3, "base.yaw": v["base.yaw"] + 1.0})
+    low, high = (np.asarray(b) for b in rx90.joint_bounds())
+    fit, held = rng.uniform(low, high, (60, 6)), rng.uniform(low, high, (30, 6))
+    measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (60, 3))
+    term = jaxcal.position_term(rx90, fit, measured)
+    far = jaxcal.calibrate(rx90, term)
+    assert far.status == "implausible" and far.base_form == "general"
+    assert "registration" in far.message
+    named = {e["name"] for e in far.implausible}
+    assert named and all(n.startswith("base.") for n in named), named
+    truth = np.asarray(jaxcal.terminal_point(real, held))
+    assert _held_out_error(far.robot, held, truth) < 5e-5  # the estimate itself is right
+    prior = {name: 2.0 for name in named}
+    accepted = jaxcal.calibrate(rx90, term, prior=prior)
+    assert accepted.status == "converged" and accepted.base_form == "general"
+    assert _held_out_error(accepted.robot, held, truth) < 5e-5
