@@ -29,7 +29,7 @@ import numpy as np
 from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, robust_host
 from ._host import device_array, take_entries, with_entries
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
-from ._measurements import PLANE, POSE, Term
+from ._measurements import PLANE, POSE, POSITION, Term
 from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._observation import analysis_jacobian
 from ._outliers import (
@@ -782,7 +782,7 @@ def point_form_analysis(
     )
 
 
-SENSOR_KINDS = (POSE, "position")  # data in a sensor's frame: they see the base frame
+SENSOR_KINDS = (POSITION, POSE)  # data in a sensor's frame: they see the base frame
 # Names of the KK base that a user's pattern, preference or prior may mean in the file form.
 _KK_BASE_NAMES = ("theta0", "r0")
 GENERAL_BASE_NOTE = (
