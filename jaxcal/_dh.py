@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._robot import rotation_4x4, translation_4x4
+
 COLUMNS = ("type", "a", "alpha", "d", "theta")
 CONVENTIONS = ("dh", "mdh")
 TYPES = ("revolute", "prismatic")
@@ -113,20 +115,6 @@ def robot_document(rows: list[dict], convention: str, angle_unit: str, name: str
     }
 
 
-def _rot(axis: int, angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    t = np.eye(4)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    t[i, i], t[i, j], t[j, i], t[j, j] = c, -s, s, c
-    return t
-
-
-def _trans(axis: int, length: float) -> np.ndarray:
-    t = np.eye(4)
-    t[axis, 3] = length
-    return t
-
-
 def dh_product(rows: list[dict], convention: str, q: np.ndarray, to_rad=float) -> np.ndarray:
     """The DH product T_1(q_1) ... T_n(q_n), (N, 4, 4), for readings ``q`` (N, n) in radians
     and metres (the table's angles converted by ``to_rad``)."""
@@ -137,11 +125,16 @@ def dh_product(rows: list[dict], convention: str, q: np.ndarray, to_rad=float) -
             theta = to_rad(row["theta"]) + (readings[i] if row["type"] == "revolute" else 0.0)
             d = row["d"] + (readings[i] if row["type"] == "prismatic" else 0.0)
             if convention == "dh":
-                t = t @ _rot(2, theta) @ _trans(2, d) @ _trans(0, row["a"])
-                t = t @ _rot(0, to_rad(row["alpha"]))
+                t = (
+                    t
+                    @ rotation_4x4(2, theta)
+                    @ translation_4x4(2, d)
+                    @ translation_4x4(0, row["a"])
+                )
+                t = t @ rotation_4x4(0, to_rad(row["alpha"]))
             else:
-                t = t @ _rot(0, to_rad(row["alpha"])) @ _trans(0, row["a"])
-                t = t @ _rot(2, theta) @ _trans(2, d)
+                t = t @ rotation_4x4(0, to_rad(row["alpha"])) @ translation_4x4(0, row["a"])
+                t = t @ rotation_4x4(2, theta) @ translation_4x4(2, d)
         out.append(t)
     return np.stack(out)
 

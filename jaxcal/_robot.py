@@ -482,23 +482,26 @@ def _tool_indices(structure: RobotStructure, k: int) -> list[int]:
 BASE_LEVER_TOL = 1e-2  # m: smallest singular value of the base's rigid motions (rad x 1 m)
 
 
-def _kk_frame_one(values) -> np.ndarray:
+def rotation_4x4(axis: int, angle: float) -> np.ndarray:
+    """Homogeneous rotation about frame axis 0, 1, 2 (x, y, z), NumPy (host code)."""
+    c, s = math.cos(angle), math.sin(angle)
+    out = np.eye(4)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    out[i, i], out[i, j], out[j, i], out[j, j] = c, -s, s, c
+    return out
+
+
+def translation_4x4(axis: int, length: float) -> np.ndarray:
+    """Homogeneous translation along frame axis 0, 1, 2 (x, y, z), NumPy (host code)."""
+    out = np.eye(4)
+    out[axis, 3] = length
+    return out
+
+
+def _kk_frame_one(v) -> np.ndarray:
     """World to frame 1 at q1 = 0 (4 x 4) of a KK base: Rz(theta0) Tz(r0) [Ry(beta1)]
-    Rx(alpha1) Tx(d1) Rz(theta1) Tz(r1), ``values`` by those names (beta1 optional)."""
-
-    def rot(axis, angle):
-        c, s = math.cos(angle), math.sin(angle)
-        i, j = [(1, 2), (2, 0), (0, 1)][axis]
-        out = np.eye(4)
-        out[i, i], out[i, j], out[j, i], out[j, j] = c, -s, s, c
-        return out
-
-    def trans(axis, length):
-        out = np.eye(4)
-        out[axis, 3] = length
-        return out
-
-    v = values
+    Rx(alpha1) Tx(d1) Rz(theta1) Tz(r1), values ``v`` by those names (beta1 optional)."""
+    rot, trans = rotation_4x4, translation_4x4
     return (
         rot(2, v["theta0"]) @ trans(2, v["r0"]) @ rot(1, v.get("beta1", 0.0))
         @ rot(0, v["alpha1"]) @ trans(0, v["d1"]) @ rot(2, v["theta1"]) @ trans(2, v["r1"])
@@ -515,7 +518,8 @@ def kk_base_lever(robot: Robot) -> float:
         return math.inf
     names = ["theta0", "r0", "beta1", "alpha1", "d1", "theta1", "r1"]
     names = [n for n in names if n in structure.index]
-    values = {n: float(robot.params[structure.index[n]]) for n in names}
+    params = np.asarray(robot.params)  # host values: no eager device indexing (`_host`)
+    values = {n: float(params[structure.index[n]]) for n in names}
     frame = _kk_frame_one(values)
     twists, h = [], 1e-6
     for name in names:
