@@ -27,25 +27,17 @@ def _with(robot, **values):
     return robot.with_params(params)
 
 
-def _frame_one(v) -> np.ndarray:
-    """World -> frame 1 at q1 = 0 from the contract's products (numpy_oracle's factors)."""
-    return (
-        oracle.base_frame(v)
-        @ oracle.rot("y", v.get("beta1", 0.0))
-        @ oracle.rot("x", v["alpha1"])
-        @ oracle.trans("x", v["d1"])
-        @ oracle.rot("z", v["theta1"])
-        @ oracle.trans("z", v["r1"])
-    )
+def _frame_one(robot) -> np.ndarray:
+    """World -> frame 1 at q = 0 from the contract's products (`numpy_oracle.frames`)."""
+    types = robot.structure.joint_types
+    return oracle.frames(robot.as_dict(), types, np.zeros(robot.n_joints))[1]
 
 
 def test_the_general_base_is_the_same_transform(rx90, puma):
     for robot in (rx90, _with(puma, theta0=0.4, r0=0.3)):
         general = with_general_base(robot)
         assert general.structure.base == "frame"
-        np.testing.assert_allclose(
-            _frame_one(general.as_dict()), _frame_one(robot.as_dict()), atol=1e-15
-        )
+        np.testing.assert_allclose(_frame_one(general), _frame_one(robot), atol=1e-15)
         q = np.random.default_rng(1).uniform(-1.0, 1.0, (6, robot.n_joints))
         np.testing.assert_allclose(
             np.asarray(jaxcal.terminal_point(general, q)),
