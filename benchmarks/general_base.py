@@ -11,6 +11,9 @@ configurations it was not fitted to:
 * simulated: the bundled RX-90, its tracker frame 2 / 3 mm and 3 mrad off the file's base, the
   arm 0.5 mm / 0.5 mrad off nominal, 80 positions with 10 um noise; error against the real
   robot's points at 40 other configurations (the data of `tests/test_general_base.py`);
+* simulated, known planes (method 1): the same kind of RX-90 touching four known planes in
+  general position (60 touches each, probe noise 10 um), judged the same way; and on three of
+  them, where the forms identify as much and `calibrate` keeps the file's form;
 * measured (with ``--realdata``): the IRB 120 point-1 file with its registration removed (base
   at identity, joint 1 on z0: 0.9 m from the tracker's origin), a quarter of the
   configurations held out (the calibration's own ``--holdout`` figure).
@@ -26,13 +29,21 @@ from pathlib import Path
 import numpy as np
 
 import jaxcal
+from jaxcal._calibrate import general_base_sees_more
 from jaxcal._robot import kk_base_lever, with_general_base
-from jaxcal._simulate import ErrorScale, perturb
+from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
+
+# Four known planes in general position within the RX-90's reach (n . x = d).
+KNOWN_PLANES = {
+    0: ((0.1, 0.2, 1.0), 0.3),
+    1: ((1.0, 0.3, 0.1), 0.5),
+    2: ((-0.2, 1.0, 0.3), 0.45),
+    3: ((0.7, 0.7, 0.5), 0.6),
+}
 
 
-def simulated() -> dict:
-    rx90 = jaxcal.load_robot(jaxcal.bundled_robot_path("rx90"))
-    rng = np.random.default_rng(3)
+def registered_off(rx90, rng) -> jaxcal.Robot:
+    """The RX-90 0.5 mm / 0.5 mrad off nominal, its world frame 2 / 3 mm and 3 mrad off."""
     real = perturb(with_general_base(rx90), ErrorScale(5e-4, 5e-4), rng)
     params = np.asarray(real.params).copy()
     index = real.structure.index
@@ -43,7 +54,13 @@ def simulated() -> dict:
         ("base.roll", 1e-3),
     ):
         params[index[name]] += offset
-    real = real.with_params(params)
+    return real.with_params(params)
+
+
+def simulated() -> dict:
+    rx90 = jaxcal.load_robot(jaxcal.bundled_robot_path("rx90"))
+    rng = np.random.default_rng(3)
+    real = registered_off(rx90, rng)
     low, high = (np.asarray(b) for b in rx90.joint_bounds())
     fit, held = rng.uniform(low, high, (80, 6)), rng.uniform(low, high, (40, 6))
     measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (80, 3))
@@ -52,6 +69,45 @@ def simulated() -> dict:
     out = {"robot": "rx90 (simulated)", "kk_base_lever_m": kk_base_lever(rx90)}
     for label, regular in (("kk", False), ("general", True)):
         result = jaxcal.calibrate(rx90, term, regular_base=regular)
+        error = np.linalg.norm(
+            np.asarray(jaxcal.terminal_point(result.robot, held)) - truth, axis=1
+        )
+        out[label] = {
+            "status": result.status,
+            "rank": result.identifiability.rank,
+            "rms_mm": 1e3 * result.rms_after,
+            "held_out_mean_mm": 1e3 * float(error.mean()),
+            "held_out_max_mm": 1e3 * float(error.max()),
+        }
+    return out
+
+
+def known_planes(n_planes: int) -> dict:
+    rx90 = jaxcal.load_robot(jaxcal.bundled_robot_path("rx90"))
+    rng = np.random.default_rng(3)
+    real = registered_off(rx90, rng)
+    planes = {
+        k: (tuple(np.asarray(n) / np.linalg.norm(n)), d)
+        for k, (n, d) in KNOWN_PLANES.items()
+        if k < n_planes
+    }
+    data, used = simulate_data(
+        real, rx90, "plane-known", 60 * n_planes, rng, Noise(sensor=1e-5), planes=planes
+    )
+    term = jaxcal.plane_term(rx90, data.joints, used, False, plane_ids=data.ids)
+    low, high = (np.asarray(b) for b in rx90.joint_bounds())
+    held = rng.uniform(low, high, (40, 6))
+    truth = np.asarray(jaxcal.terminal_point(real, held))
+    out = {
+        "robot": f"rx90 (simulated), {n_planes} known planes",
+        "kk_base_lever_m": kk_base_lever(rx90),
+        "general_base_sees_more": general_base_sees_more(rx90, (term,)),
+    }
+    for label, regular in (("kk", False), ("general", True)):
+        # On three planes `calibrate` keeps the file's form: the general form is forced here
+        # (the robot given in it) to show what it would do.
+        robot = with_general_base(rx90) if regular else rx90
+        result = jaxcal.calibrate(robot, term, regular_base=False)
         error = np.linalg.norm(
             np.asarray(jaxcal.terminal_point(result.robot, held)) - truth, axis=1
         )
@@ -98,11 +154,13 @@ def main() -> None:
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args()
     jaxcal.configure_runtime(cpu_devices=1)
-    rows = [simulated()]
+    rows = [simulated(), known_planes(4), known_planes(3)]
     if args.realdata:
         rows.append(unregistered_irb(args.realdata))
     for row in rows:
-        print(f"{row['robot']}: KK base lever {row['kk_base_lever_m']:.3g} m")
+        seen = row.get("general_base_sees_more")
+        more = "" if seen is None else f"; the general base identifies more: {seen}"
+        print(f"{row['robot']}: KK base lever {row['kk_base_lever_m']:.3g} m{more}")
         for label in ("kk", "general"):
             r = row[label]
             print(

@@ -791,15 +791,26 @@ GENERAL_BASE_NOTE = (
 )
 
 
+def sees_the_world_frame(term) -> bool:
+    """Whether a term's data are given in the world frame with nothing of their own to
+    identify: a sensor's measurements (position, pose) or known planes (method 1, eq. 7-9),
+    whose coefficients are in that frame. Unknown planes and points carry their own
+    unknowns, which take up the base's motion."""
+    if term.method in SENSOR_KINDS:
+        return True
+    return term.method == PLANE and all(chart == "known" for chart in term.charts)
+
+
 def uses_general_base(robot: Robot, terms, patterns=(), prior=None) -> bool:
     """Whether `calibrate` identifies the base as a general frame (`with_general_base`, the
-    regular form of INTERFACE.md section 7): every term measures in a sensor's frame
-    (position, pose), the file's KK base is singular there (`kk_base_lever` below
-    BASE_LEVER_TOL: a registration off sideways is not representable), and no pattern,
-    preference or per-parameter prior names theta0 or r0 (the file form's own names). Data
-    mixed with planes or points keep the file's form (its base names), where the planes'
-    or points' unknowns take up much of the base's motion."""
-    if not terms or not all(t.method in SENSOR_KINDS for t in terms):
+    regular form of INTERFACE.md section 7): every term sees the world frame
+    (`sees_the_world_frame`: position, pose, known planes), the file's KK base is singular
+    there (`kk_base_lever` below BASE_LEVER_TOL: a registration off sideways is not
+    representable), and no pattern, preference or per-parameter prior names theta0 or r0
+    (the file form's own names). Data mixed with unknown planes or points keep the file's
+    form (its base names), where the planes' or points' unknowns take up much of the base's
+    motion."""
+    if not terms or not all(sees_the_world_frame(t) for t in terms):
         return False
     if kk_base_lever(robot) >= BASE_LEVER_TOL:
         return False
@@ -809,6 +820,31 @@ def uses_general_base(robot: Robot, terms, patterns=(), prior=None) -> bool:
     if prior is not None:
         named |= set(prior.per_parameter)
     return not any(fnmatch.fnmatchcase(n, p) for n in _KK_BASE_NAMES for p in [*patterns, *named])
+
+
+def general_base_sees_more(robot: Robot, terms, free=None, fix=None, seed: int = 0) -> bool:
+    """Whether the data see more through the general base than through the file's singular
+    KK base (`uses_general_base` holding): always for a sensor's data, which see a sideways
+    registration; for known planes only when the general form's structural rank is higher,
+    as with four planes or more, where the base's three translations and the arm's scale
+    are told apart (on three planes or fewer a scale change of the arm moves each plane's
+    touches by a constant, which base translations do too, so both forms identify as much
+    and the file's form is kept). Both analyses use the same synthetic touches (the forms
+    have the same terminal points)."""
+    if all(t.method in SENSOR_KINDS for t in terms):
+        return True
+    general = with_general_base(robot)
+    problem = Problem(robot.structure, tuple(terms))
+    general_problem = Problem(general.structure, tuple(terms))
+    synthetic = synthetic_terms(robot, problem, seed=seed)
+    ranks = [
+        structural_identifiability(
+            form, form_problem, synthetic=synthetic,
+            fixed=fixed_names(form_problem.parameter_names, form.parameter_names, free, fix),
+        ).rank
+        for form, form_problem in ((robot, problem), (general, general_problem))
+    ]  # fmt: skip
+    return ranks[1] > ranks[0]
 
 
 def calibrate(
@@ -874,8 +910,9 @@ def calibrate(
             with restarts, a change of representative back to the base set, a polish); the
             plain solve elsewhere. ``"plain"``: Levenberg-Marquardt / Gauss-Newton over the
             base set from the nominal robot, nothing else.
-        regular_base: with position or pose data only (a sensor's frame) and a KK base that puts
-            joint 1's axis on z0 (`uses_general_base`), identify the base as the general
+        regular_base: with position, pose or known-plane data only (the world frame) and a
+            KK base that puts joint 1's axis on z0 (`uses_general_base`; known planes only
+            where that sees more, `general_base_sees_more`), identify the base as the general
             frame of the same transform (`with_general_base`: ``[base] xyz/rpy``, the regular
             form of INTERFACE.md section 7, where the KK base cannot move joint 1's axis
             sideways: a tracker frame's registration is then not representable). The
@@ -903,7 +940,11 @@ def calibrate(
     terms = tuple(terms)
     patterns = split_patterns(free) + split_patterns(fix) + list(prefer or ())
     general = regular_base and identifiability is None
-    if general and uses_general_base(robot, terms, patterns, prior):
+    if (
+        general
+        and uses_general_base(robot, terms, patterns, prior)
+        and general_base_sees_more(robot, terms, free, fix, seed)
+    ):
         result = calibrate(
             with_general_base(robot), terms, solver=solver, options=options, prefer=prefer,
             seed=seed, loss=loss, allow_weak_data=allow_weak_data, free=free, fix=fix,

@@ -155,13 +155,19 @@ def cmd_identifiable(args) -> int:
         doc["point_form"] = points.to_json(args.method)
     general = None
     if not (args.free or args.fix or args.prefer):
-        from ._calibrate import uses_general_base
+        from ._calibrate import SENSOR_KINDS, uses_general_base
         from ._robot import with_general_base
 
         if uses_general_base(robot, template.terms):
             general = _analysis(with_general_base(robot), method, context, args)[1]
-            doc["base_form"] = "general"
-            doc["general_base"] = general.to_json(args.method)
+            # Known planes see more through the general base only from four planes on
+            # (`general_base_sees_more`); `calibrate` keeps the file's form otherwise.
+            sensor = all(t.method in SENSOR_KINDS for t in template.terms)
+            if sensor or general.rank > result.rank:
+                doc["base_form"] = "general"
+                doc["general_base"] = general.to_json(args.method)
+            else:
+                general = None
     scale_note = None
     if context.distances:
         plain = _analysis(robot, method, dataclasses.replace(context, distances={}), args, fixed)[1]
@@ -211,10 +217,10 @@ def cmd_identifiable(args) -> int:
     if general is not None:
         print(
             "note: this KK base puts joint 1's axis on z0, where no base parameter moves the "
-            "axis sideways, so a sensor frame's registration is not representable; calibrate "
-            "identifies the base as a general frame ([base] xyz/rpy, the same transform) and "
-            f"writes it so. General base: rank {general.rank}, non-identifiable "
-            f"{', '.join(general.non_identifiable) or '-'}"
+            "axis sideways, so the world frame's registration (a sensor's, the known planes') "
+            "is not representable; calibrate identifies the base as a general frame "
+            "([base] xyz/rpy, the same transform) and writes it so. General base: rank "
+            f"{general.rank}, non-identifiable {', '.join(general.non_identifiable) or '-'}"
         )
     return 0
 

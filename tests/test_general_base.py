@@ -15,9 +15,9 @@ import pytest
 from props_support import cli
 
 import jaxcal
-from jaxcal._calibrate import uses_general_base
+from jaxcal._calibrate import general_base_sees_more, uses_general_base
 from jaxcal._robot import BASE_LEVER_TOL, kk_base_lever, with_general_base
-from jaxcal._simulate import ErrorScale, perturb
+from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
 
 
 def _with(robot, **values):
@@ -109,10 +109,13 @@ def test_naming_the_kk_base_keeps_the_file_form(rx90, registered_off_sideways):
     assert not uses_general_base(rx90, (term,), patterns=["theta0"])
     assert not uses_general_base(rx90, (term,), prior={"r0": 0.01})
     assert jaxcal.calibrate(rx90, term, free="theta*,r0").base_form == "file"
-    # Planes and points (alone or with sensor data) keep the file's form and its names.
+    # Unknown planes and points (alone or with sensor data) keep the file's form and its
+    # names; known planes are in the world frame, as a sensor's data are.
     plane = jaxcal.plane_term(rx90, np.zeros((3, 6)), {0: ((0.0, 0.0, 1.0), 0.5)}, True)
     assert not uses_general_base(rx90, (plane,))
     assert not uses_general_base(rx90, (term, plane))
+    known = jaxcal.plane_term(rx90, np.zeros((3, 6)), {0: ((0.0, 0.0, 1.0), 0.5)}, False)
+    assert uses_general_base(rx90, (known,)) and uses_general_base(rx90, (term, known))
 
 
 def test_the_command_line_says_so_and_writes_the_general_base(
@@ -126,6 +129,15 @@ def test_the_command_line_says_so_and_writes_the_general_base(
     doc = json.loads(out)
     assert code == 0 and doc["base_form"] == "general"
     assert doc["general_base"]["rank"] == doc["rank"] + 1  # the sideways translation
+    code, out, _ = cli("identifiable", robot_path, "--method", "position")
+    assert code == 0 and f"General base: rank {doc['general_base']['rank']}," in out
+    # Known planes: from four planes on (the scale told from the base's translations).
+    for planes, general in (("3", False), ("4", True)):
+        code, out, _ = cli("identifiable", robot_path, "--method", "plane-known",
+                           "--planes", planes, "--json")  # fmt: skip
+        doc = json.loads(out)
+        assert code == 0 and ("general_base" in doc) == general, planes
+        assert doc.get("general_base", {"rank": doc["rank"] + 1})["rank"] == doc["rank"] + 1
     cal, report = tmp_path / "cal.toml", tmp_path / "cal.json"
     code, _, err = cli("calibrate", robot_path, data, "--method", "position", "--out", cal,
                        "--report", report)  # fmt: skip
@@ -158,3 +170,92 @@ def test_a_far_registration_is_named_and_its_suggested_prior_converges(rx90):
     accepted = jaxcal.calibrate(rx90, term, prior=prior)
     assert accepted.status == "converged" and accepted.base_form == "general"
     assert _held_out_error(accepted.robot, held, truth) < 5e-5
+
+
+def _unit(v) -> tuple[float, float, float]:
+    v = np.asarray(v, dtype=float)
+    return tuple(v / np.linalg.norm(v))
+
+
+# Four known planes in general position, within the RX-90's reach.
+KNOWN_PLANES = {
+    0: (_unit((0.1, 0.2, 1.0)), 0.3),
+    1: (_unit((1.0, 0.3, 0.1)), 0.5),
+    2: (_unit((-0.2, 1.0, 0.3)), 0.45),
+    3: (_unit((0.7, 0.7, 0.5)), 0.6),
+}
+
+
+@pytest.fixture(scope="module")
+def touches_registered_off_sideways(rx90):
+    """The sideways-registered RX-90 of `registered_off_sideways` touching the four known
+    planes (40 touches each, probe noise 1e-6 m: four planes determine the scale weakly, so
+    the estimate's error off the planes is ~20 x the noise), and 40 configurations off the
+    planes."""
+    rng = np.random.default_rng(3)
+    real = perturb(with_general_base(rx90), ErrorScale(5e-4, 5e-4), rng)
+    v = real.as_dict()
+    real = _with(real, **{"base.x": v["base.x"] + 0.002, "base.y": v["base.y"] + 0.003,
+                          "base.yaw": v["base.yaw"] + 0.003})  # fmt: skip
+    data, planes = simulate_data(
+        real, rx90, "plane-known", 160, rng, Noise(sensor=1e-6), planes=KNOWN_PLANES
+    )
+    low, high = (np.asarray(b) for b in rx90.joint_bounds())
+    held = rng.uniform(low, high, (40, 6))
+    return real, data, planes, held, np.asarray(jaxcal.terminal_point(real, held))
+
+
+def test_three_known_planes_cannot_tell_the_arms_scale_from_the_base(
+    rx90, touches_registered_off_sideways
+):
+    """Closed form: scaling every length by (1 + s) moves each point p to (1 + s) p, so a
+    touch of the plane n . x = d moves by s d along n; a base translation t with n_k . t =
+    -s d_k for three planes takes that back exactly. Four planes in general position see
+    it. So only from four known planes does the general base identify more than the KK
+    base (whose two translations, r0 and d1, leave the scale to stand in for the third)."""
+    real, data, planes, _, _ = touches_registered_off_sideways
+    s = 0.01
+    params = np.where(real.structure.length_mask, 1.0 + s, 1.0) * np.asarray(real.params)
+    normals = np.array([planes[k].normal for k in range(3)])
+    offsets = np.array([planes[k].offset for k in range(3)])
+    shift = np.linalg.solve(normals, -s * offsets)
+    for axis, value in zip("xyz", shift, strict=True):
+        params[real.structure.index[f"base.{axis}"]] += value
+    scaled = real.with_params(params)
+    points, moved = (np.asarray(jaxcal.terminal_point(r, data.joints)) for r in (real, scaled))
+    for k in range(4):
+        rows = data.ids == k
+        n = np.asarray(planes[k].normal)
+        # The touches are off their planes by the probe noise: that offset scales too.
+        change = (moved[rows] - points[rows]) @ n - s * (points[rows] @ n - planes[k].offset)
+        if k < 3:
+            np.testing.assert_allclose(change, 0.0, atol=1e-12)
+        else:
+            assert np.min(np.abs(change)) > 1e-4  # s d_4 + n_4 . t, the same at every touch
+    # Elsewhere the two robots are s |p| apart: three planes cannot locate the arm.
+    assert np.min(np.linalg.norm(moved - points, axis=1)) > 1e-3
+
+    def term_of(ids):
+        rows = np.isin(data.ids, ids)
+        chosen = {k: planes[k] for k in ids}
+        return jaxcal.plane_term(rx90, data.joints[rows], chosen, False, plane_ids=data.ids[rows])
+
+    assert not general_base_sees_more(rx90, (term_of([0, 1, 2]),))
+    assert jaxcal.calibrate(rx90, term_of([0, 1, 2])).base_form == "file"
+    assert general_base_sees_more(rx90, (term_of([0, 1, 2, 3]),))
+
+
+def test_four_known_planes_are_calibrated_with_the_general_base(
+    rx90, touches_registered_off_sideways
+):
+    _, data, planes, held, truth = touches_registered_off_sideways
+    term = jaxcal.plane_term(rx90, data.joints, planes, False, plane_ids=data.ids)
+    result = jaxcal.calibrate(rx90, term)
+    assert result.status == "converged" and result.base_form == "general"
+    assert result.rms_after < 2e-6  # probe noise 1e-6 m
+    assert _held_out_error(result.robot, held, truth) < 1e-4
+    # The KK form cannot move joint 1's axis sideways: it cannot fit the touches, and it is
+    # millimetres off the real robot.
+    kk = jaxcal.calibrate(rx90, term, regular_base=False)
+    assert kk.base_form == "file" and kk.rms_after > 1e-5
+    assert _held_out_error(kk.robot, held, truth) > 1e-3
