@@ -68,18 +68,20 @@ def simulated() -> dict:
     truth = np.asarray(jaxcal.terminal_point(real, held))
     out = {"robot": "rx90 (simulated)", "kk_base_lever_m": kk_base_lever(rx90)}
     for label, regular in (("kk", False), ("general", True)):
-        result = jaxcal.calibrate(rx90, term, regular_base=regular)
-        error = np.linalg.norm(
-            np.asarray(jaxcal.terminal_point(result.robot, held)) - truth, axis=1
-        )
-        out[label] = {
-            "status": result.status,
-            "rank": result.identifiability.rank,
-            "rms_mm": 1e3 * result.rms_after,
-            "held_out_mean_mm": 1e3 * float(error.mean()),
-            "held_out_max_mm": 1e3 * float(error.max()),
-        }
+        out[label] = figures(jaxcal.calibrate(rx90, term, regular_base=regular), held, truth)
     return out
+
+
+def figures(result, held, truth) -> dict:
+    """Status, rank, RMS and the error against the real robot's points ``truth`` at ``held``."""
+    error = np.linalg.norm(np.asarray(jaxcal.terminal_point(result.robot, held)) - truth, axis=1)
+    return {
+        "status": result.status,
+        "rank": result.identifiability.rank,
+        "rms_mm": 1e3 * result.rms_after,
+        "held_out_mean_mm": 1e3 * float(error.mean()),
+        "held_out_max_mm": 1e3 * float(error.max()),
+    }
 
 
 def known_planes(n_planes: int) -> dict:
@@ -107,17 +109,7 @@ def known_planes(n_planes: int) -> dict:
         # On three planes `calibrate` keeps the file's form: the general form is forced here
         # (the robot given in it) to show what it would do.
         robot = with_general_base(rx90) if regular else rx90
-        result = jaxcal.calibrate(robot, term, regular_base=False)
-        error = np.linalg.norm(
-            np.asarray(jaxcal.terminal_point(result.robot, held)) - truth, axis=1
-        )
-        out[label] = {
-            "status": result.status,
-            "rank": result.identifiability.rank,
-            "rms_mm": 1e3 * result.rms_after,
-            "held_out_mean_mm": 1e3 * float(error.mean()),
-            "held_out_max_mm": 1e3 * float(error.max()),
-        }
+        out[label] = figures(jaxcal.calibrate(robot, term, regular_base=False), held, truth)
     return out
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, robust_host
 from ._host import device_array, take_entries, with_entries
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
+from ._kinematics import tool_frame_compiled
 from ._measurements import PLANE, POSE, POSITION, Term
 from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._observation import analysis_jacobian
@@ -45,14 +46,18 @@ from ._priors import Plausibility, PriorSpec, fixed_names, prior_vectors, split_
 from ._problem import Prior, Problem, solve_base
 from ._robot import (
     BASE_LEVER_TOL,
+    TOOL_LEVER_TOL,
     TOOL_POINT,
     Robot,
     kk_base_lever,
+    kk_tool_lever,
     parameter_kind,
     point_form_jacobian,
+    tool_transform,
     with_general_base,
     with_point_tools,
     with_tool_points_of,
+    with_xyzrpy_tools,
 )
 from ._runtime import QUICK_COMPILE, require_x64
 from ._solvers import (
@@ -847,6 +852,117 @@ def general_base_sees_more(robot: Robot, terms, free=None, fix=None, seed: int =
     return ranks[1] > ranks[0]
 
 
+XYZRPY_TOOL_NOTE = (
+    "tools identified as xyz/rpy frames in frame n: the file's KK tool frame lies on the "
+    "last joint's axis, where nothing tilts it about y_n or moves it along y_n, and the pose "
+    "data need that"
+)
+# How much better the xyz/rpy tools must explain pose data to be kept: the F statistic of
+# their more directions (F(2, many) exceeds 25 by chance with odds ~1e-11, F(1, many) ~1e-6).
+XYZRPY_TOOL_F = 25.0
+# A fit this close explains the data exactly (metres or radians: no sensor resolves 1 nm), so
+# rounding-level differences between two exact fits decide nothing.
+EXACT_FIT_RMS = 1e-9
+
+
+def singular_pose_tools(robot: Robot, terms, patterns=(), prior=None) -> tuple[int, ...]:
+    """The tools `calibrate` also identifies as xyz/rpy frames (`with_xyzrpy_tools`, an
+    extension of INTERFACE.md section 7): with pose data among the terms, the KK or general
+    tools whose frame is singular with the last joint's theta_n and r_n (`kk_tool_lever`
+    below TOOL_LEVER_TOL: a tool whose z lies along joint n's axis), unless a pattern,
+    preference or per-parameter prior names one of that tool's parameters or theta_n, r_n."""
+    if not any(t.method == POSE for t in terms):
+        return ()
+    named = set(PriorSpec.from_table(robot.info.prior).per_parameter)
+    if isinstance(prior, dict):
+        prior = PriorSpec.from_table(prior)
+    if prior is not None:
+        named |= set(prior.per_parameter)
+    structure = robot.structure
+    n = structure.n_joints
+    out = []
+    for k, tool in enumerate(structure.tools):
+        if kk_tool_lever(robot, k) >= TOOL_LEVER_TOL:
+            continue
+        suffix = f".{tool.name}" if tool.name else ""
+        own = [f"{kind}{n + 1}{suffix}" for kind in tool.parameter_kinds()]
+        own += [f"theta{n}", f"r{n}"]
+        if not any(fnmatch.fnmatchcase(x, p) for x in own for p in [*patterns, *named]):
+            out.append(k)
+    return tuple(out)
+
+
+# The score statistic below which the file form's pose fit shows no sign of a tool tilted
+# about y_n or moved along y_n (chi-square of 2 degrees of freedom exceeds 10 by chance with
+# odds 0.7%): the xyz/rpy fit, a second compile of the whole calibration, is then skipped.
+TOOL_SCORE_SCREEN = 10.0
+
+
+def tool_tilt_score(result: CalibrationResult, tools) -> float:
+    """How strongly the file form's pose fit asks for the directions its singular tools
+    lack: the score (Lagrange multiplier) statistic g^T (J^T J)^-1 g / sigma^2 of the
+    columns J that tilt each tool about y_n and move it along y_n (in frame n), with g = J^T
+    r the gradient at the fit (r the weighted data rows; r is orthogonal to the fitted
+    columns there, so g is the projected gradient; J unprojected makes the statistic a lower
+    bound) and sigma^2 the fit's residual variance. Pose rows only, host NumPy."""
+    problem, robot = result.problem, result.robot
+    rows = np.asarray(_data_rows(problem.with_prior(None), jnp.asarray(result.x)))
+    columns = np.zeros((rows.size, 2 * len(tools)))
+    cursor = 0
+    for term in problem.terms:
+        if term.method == POSE:
+            weight = np.asarray(term.weight)
+            joints, term_tools = np.asarray(term.joints), np.asarray(term.tools)
+            for slot, k in enumerate(tools):
+                mask = term_tools == k
+                if not mask.any():
+                    continue
+                rotation, _ = (
+                    np.asarray(a) for a in tool_frame_compiled(robot, joints[mask], tool=k)
+                )
+                tool = tool_transform(robot, k)
+                frame_n = rotation @ tool[:3, :3].T  # world <- frame n, per configuration
+                y = frame_n[:, :, 1]
+                lever = frame_n @ np.cross([0.0, 1.0, 0.0], tool[:3, 3])
+                tilt = np.concatenate([lever, y], axis=1)  # position rows, then rotation
+                slide = np.concatenate([y, np.zeros_like(y)], axis=1)
+                block = columns[cursor : cursor + 6 * term.n_configs].reshape(
+                    -1, 6, columns.shape[1]
+                )
+                block[mask, :, 2 * slot] = weight[mask, None] * tilt
+                block[mask, :, 2 * slot + 1] = weight[mask, None] * slide
+        cursor += term.n_rows
+    dof = rows.size - result.identifiability.rank - problem.n_unknowns
+    variance = float(rows @ rows) / max(dof, 1)
+    if variance <= 0.0:
+        return 0.0
+    gradient = columns.T @ rows
+    return float(gradient @ np.linalg.pinv(columns.T @ columns) @ gradient) / variance
+
+
+def _explains_more(regular: CalibrationResult, file: CalibrationResult) -> bool:
+    """Whether the xyz/rpy tools' fit explains the data better than the file form's beyond
+    chance: it ended converged (or the file form did not), the file form's fit is not exact
+    (EXACT_FIT_RMS), and the F statistic of its more directions (the rank difference: 2 per
+    tool on the flange axis, 1 with an offset d that lets theta_n move it along y_n)
+    exceeds XYZRPY_TOOL_F."""
+    extra = max(1, regular.identifiability.rank - file.identifiability.rank)
+    if regular.status != "converged":
+        return False
+    if file.status != "converged":
+        return True
+    if file.rms_after <= EXACT_FIT_RMS:
+        return False
+    rows = regular.problem.n_data_rows
+    dof = rows - regular.identifiability.rank - regular.problem.n_unknowns
+    ssr_regular, ssr_file = rows * regular.rms_after**2, rows * file.rms_after**2
+    if dof <= 0 or ssr_file <= ssr_regular:
+        return False
+    if ssr_regular == 0.0:
+        return True
+    return (ssr_file - ssr_regular) / extra / (ssr_regular / dof) > XYZRPY_TOOL_F
+
+
 def calibrate(
     robot: Robot,
     terms: Term | list[Term] | tuple[Term, ...],
@@ -902,7 +1018,12 @@ def calibrate(
             search that reached a fit at the noise floor (implausible only because the real
             robot is far from nominal: the re-gauge already wrote its tool in the file's form),
             nor after one that ended implausible in the arm's parameters alone (a degenerate
-            valley the point form shares: `_valley_of_the_arm`).
+            valley the point form shares: `_valley_of_the_arm`). With pose data, each KK
+            tool frame along the last joint's axis (`singular_pose_tools`) is fitted as an
+            xyz/rpy frame too when the file form's fit asks for the directions it lacks
+            (`tool_tilt_score` above TOOL_SCORE_SCREEN), and kept when it explains the data
+            better beyond chance (`_explains_more`); the calibrated robot then has xyz/rpy
+            tools and ``tool_form`` says "xyzrpy".
         strategy: ``"robust"`` (default): for planar data with Levenberg-Marquardt and no
             prior, the plain solve first and, when its fit is not plausible (RMS above
             max(1e-4 x the initial RMS, 0.1 mm), or a robot folded onto the plane), the
@@ -953,6 +1074,28 @@ def calibrate(
         )  # fmt: skip
         return dataclasses.replace(
             result, base_form="general", message=f"{result.message} ({GENERAL_BASE_NOTE})"
+        )
+    singular = singular_pose_tools(robot, terms, patterns, prior) if regular_tools else ()
+    if singular and identifiability is None:
+        # Pose data see the tool's orientation: fit the file's tool form and the xyz/rpy
+        # frames (regular everywhere), and keep the latter only where the data need it.
+        kwargs = dict(
+            solver=solver, options=options, prefer=prefer, seed=seed, loss=loss,
+            allow_weak_data=allow_weak_data, free=free, fix=fix, prior=prior, noise=noise,
+            plausible=plausible, regular_tools=False, strategy=strategy, outliers=outliers,
+            regular_base=False,
+        )  # fmt: skip
+        file_form = calibrate(robot, terms, **kwargs)
+        if file_form.status == "converged" and (
+            file_form.rms_after <= EXACT_FIT_RMS
+            or tool_tilt_score(file_form, singular) <= TOOL_SCORE_SCREEN
+        ):
+            return file_form
+        frames = calibrate(with_xyzrpy_tools(robot, singular), terms, **kwargs)
+        if not _explains_more(frames, file_form):
+            return file_form
+        return dataclasses.replace(
+            frames, tool_form="xyzrpy", message=f"{frames.message} ({XYZRPY_TOOL_NOTE})"
         )
     settings = dict(
         solver=solver, options=options, prefer=prefer, seed=seed, loss=loss,

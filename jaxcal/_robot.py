@@ -48,11 +48,14 @@ BASE_FRAME = "frame"
 BASE_KINDS = (BASE_KK, BASE_FRAME)
 
 # Tool forms: the KK tool frame (alpha, d, theta, r), the general one that adds (gamma, b)
-# first, and a point (x, y, z) in frame n.
+# first, a point (x, y, z) in frame n, and a frame given as xyz / rpy in frame n
+# (Trans(x, y, z) Rot(z, yaw) Rot(y, pitch) Rot(x, roll), as the general base: regular
+# everywhere, an extension of INTERFACE.md section 7 for pose data).
 TOOL_FRAME = "frame"
 TOOL_GENERAL = "general"
 TOOL_POINT = "point"
-TOOL_KINDS = (TOOL_FRAME, TOOL_GENERAL, TOOL_POINT)
+TOOL_XYZRPY = "xyzrpy"
+TOOL_KINDS = (TOOL_FRAME, TOOL_GENERAL, TOOL_POINT, TOOL_XYZRPY)
 
 TOOL_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 
@@ -92,6 +95,8 @@ class ToolSpec:
     def parameter_kinds(self) -> tuple[str, ...]:
         if self.kind == TOOL_POINT:
             return ("x", "y", "z")
+        if self.kind == TOOL_XYZRPY:
+            return ("x", "y", "z", "roll", "pitch", "yaw")
         head = ("gamma", "b") if self.kind == TOOL_GENERAL else ()
         return head + ("alpha", "d", "theta", "r")
 
@@ -207,8 +212,14 @@ class RobotStructure:
         for tool in self.tools:
             suffix = f".{tool.name}" if tool.name else ""
             idx = {k: add(f"{k}{t}{suffix}") for k in tool.parameter_kinds()}
-            if tool.kind == TOOL_POINT:
+            if tool.kind in (TOOL_POINT, TOOL_XYZRPY):
                 factors = [("trans", a, idx[k], None, None) for a, k in enumerate("xyz")]
+                if tool.kind == TOOL_XYZRPY:
+                    factors += [
+                        ("rot", 2, idx["yaw"], None, None),
+                        ("rot", 1, idx["pitch"], None, None),
+                        ("rot", 0, idx["roll"], None, None),
+                    ]
             else:
                 factors = []
                 if tool.kind == TOOL_GENERAL:
@@ -445,7 +456,7 @@ def _tool_point(kind: str, values: dict[str, float]) -> np.ndarray:
     """A tool's terminal point in frame n from its parameters (INTERFACE.md section 1):
     Rz(gamma) Tz(b) Rx(alpha) Tx(d) Rz(theta) Tz(r) puts the origin at
     Rz(gamma) ([0, 0, b] + [d, -sin(alpha) r, cos(alpha) r])."""
-    if kind == TOOL_POINT:
+    if kind in (TOOL_POINT, TOOL_XYZRPY):
         return np.array([values["x"], values["y"], values["z"]])
     alpha, d, r = values["alpha"], values["d"], values["r"]
     gamma, b = values.get("gamma", 0.0), values.get("b", 0.0)
@@ -519,20 +530,111 @@ def kk_base_lever(robot: Robot) -> float:
     names = ["theta0", "r0", "beta1", "alpha1", "d1", "theta1", "r1"]
     names = [n for n in names if n in structure.index]
     params = np.asarray(robot.params)  # host values: no eager device indexing (`_host`)
-    values = {n: float(params[structure.index[n]]) for n in names}
-    frame = _kk_frame_one(values)
+    return _rigid_lever(_kk_frame_one, {n: float(params[structure.index[n]]) for n in names})
+
+
+def _rigid_lever(transform, values: dict[str, float]) -> float:
+    """The sixth singular value of the spatial twists (rotation in rad, translation in m)
+    that the parameters ``values`` give the frame ``transform(values)`` (4 x 4), by central
+    differences: 0 when some rigid motion is out of their reach."""
+    frame = transform(values)
     twists, h = [], 1e-6
-    for name in names:
+    for name in values:
         up, down = dict(values), dict(values)
         up[name] += h
         down[name] -= h
-        delta = (_kk_frame_one(up) - _kk_frame_one(down)) / (2 * h)
+        delta = (transform(up) - transform(down)) / (2 * h)
         spin = delta[:3, :3] @ frame[:3, :3].T
         omega = np.array([spin[2, 1], spin[0, 2], spin[1, 0]])
         velocity = delta[:3, 3] - np.cross(omega, frame[:3, 3])
         twists.append(np.concatenate([omega, velocity]))
     singular = np.linalg.svd(np.array(twists).T, compute_uv=False)
     return float(singular[5]) if len(singular) >= 6 else 0.0
+
+
+# A KK tool frame moves the tool in every rigid direction, with the last joint's theta_n and
+# r_n before it, only where the tool's z stands off joint n's axis or at an angle to it: with
+# the tool on that axis (alpha = 0, d = 0, the usual flange tool) theta_n, gamma and theta
+# are one rotation, r_n, b and r one translation, and nothing tilts the tool about y_n or
+# moves it along y_n. Pose data see both. The same rule as the base (BASE_LEVER_TOL).
+TOOL_LEVER_TOL = BASE_LEVER_TOL
+
+
+def _tool_transform(kind: str, v) -> np.ndarray:
+    """Frame n to the tool frame (4 x 4) of a KK or general tool, values ``v`` by kind."""
+    rot, trans = rotation_4x4, translation_4x4
+    head = np.eye(4)
+    if kind == TOOL_GENERAL:
+        head = rot(2, v["gamma"]) @ trans(2, v["b"])
+    return head @ rot(0, v["alpha"]) @ trans(0, v["d"]) @ rot(2, v["theta"]) @ trans(2, v["r"])
+
+
+def tool_transform(robot: Robot, k: int = 0) -> np.ndarray:
+    """Frame n to tool k's frame (4 x 4, host) at the robot's values, any tool form."""
+    tool = robot.structure.tools[k]
+    v = _tool_values(robot, k)
+    if tool.kind in (TOOL_FRAME, TOOL_GENERAL):
+        return _tool_transform(tool.kind, v)
+    out = translation_4x4(0, v["x"]) @ translation_4x4(1, v["y"]) @ translation_4x4(2, v["z"])
+    if tool.kind == TOOL_XYZRPY:
+        out = out @ rotation_4x4(2, v["yaw"]) @ rotation_4x4(1, v["pitch"])
+        out = out @ rotation_4x4(0, v["roll"])
+    return out
+
+
+def kk_tool_lever(robot: Robot, k: int = 0) -> float:
+    """How well tool k's KK frame, with joint n's theta_n and r_n, moves the tool frame in
+    every rigid direction: the sixth singular value of the spatial twists those parameters
+    give it (central differences), as `kk_base_lever`. 0 with the tool on joint n's axis;
+    inf for a point or xyz/rpy tool (a point has no orientation; xyz/rpy is regular)."""
+    structure = robot.structure
+    tool = structure.tools[k]
+    if tool.kind not in (TOOL_FRAME, TOOL_GENERAL):
+        return math.inf
+    n = structure.n_joints
+    params = np.asarray(robot.params)  # host values: no eager device indexing (`_host`)
+    values = {
+        f"joint.{kind}": float(params[structure.index[f"{kind}{n}"]]) for kind in "theta r".split()
+    }
+    values.update(_tool_values(robot, k))
+
+    def transform(v) -> np.ndarray:
+        joint = rotation_4x4(2, v["joint.theta"]) @ translation_4x4(2, v["joint.r"])
+        return joint @ _tool_transform(tool.kind, v)
+
+    return _rigid_lever(transform, values)
+
+
+def with_xyzrpy_tools(robot: Robot, tools=None) -> Robot:
+    """The same robot with tools ``tools`` (indices; default every KK or general tool) given
+    as xyz / rpy frames in frame n (`TOOL_XYZRPY`), exactly the same transforms:
+    xyz = the tool origin, R = Rz(yaw) Ry(pitch) Rx(roll) (pitch within +-pi/2). The rest
+    of the robot, the other tools and the prior table are unchanged."""
+    structure = robot.structure
+    chosen = {
+        k
+        for k, t in enumerate(structure.tools)
+        if t.kind in (TOOL_FRAME, TOOL_GENERAL) and (tools is None or k in tools)
+    }
+    if not chosen:
+        return robot
+    specs = tuple(
+        ToolSpec(t.name, TOOL_XYZRPY) if k in chosen else t for k, t in enumerate(structure.tools)
+    )
+    regular = dataclasses.replace(structure, tools=specs)
+    n_chain = structure.n_params - sum(len(t.parameter_kinds()) for t in structure.tools)
+    values = list(np.asarray(robot.params)[:n_chain])
+    for k, tool in enumerate(structure.tools):
+        own = _tool_values(robot, k)
+        if k not in chosen:
+            values += [own[kind] for kind in tool.parameter_kinds()]
+            continue
+        t = _tool_transform(tool.kind, own)
+        r = t[:3, :3]
+        pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
+        yaw, roll = math.atan2(r[1, 0], r[0, 0]), math.atan2(r[2, 1], r[2, 2])
+        values += [v + 0.0 for v in (*t[:3, 3], roll, pitch, yaw)]  # no -0.0 in files
+    return Robot(regular, jnp.asarray(np.array(values), dtype=jnp.float64), robot.info)
 
 
 def with_general_base(robot: Robot) -> Robot:
@@ -590,8 +692,8 @@ def point_form_jacobian(robot: Robot) -> np.ndarray:
     for k, tool in enumerate(structure.tools):
         index = _tool_indices(structure, k)
         block = out[n_chain + 3 * k : n_chain + 3 * k + 3]
-        if tool.kind == TOOL_POINT:
-            block[:, index] = np.eye(3)
+        if tool.kind in (TOOL_POINT, TOOL_XYZRPY):
+            block[:, index[:3]] = np.eye(3)  # roll, pitch, yaw turn the tool about its origin
             continue
         values = _tool_values(robot, k)
         alpha, r, gamma = values["alpha"], values["r"], values.get("gamma", 0.0)
@@ -623,8 +725,8 @@ def with_tool_points_of(template: Robot, points: Robot) -> Robot:
     for k, tool in enumerate(structure.tools):
         target = _tool_point(TOOL_POINT, _tool_values(points, k))
         index = _tool_indices(structure, k)
-        if tool.kind == TOOL_POINT:
-            values[index] = target
+        if tool.kind in (TOOL_POINT, TOOL_XYZRPY):
+            values[index[:3]] = target
             continue
         own = _tool_values(template, k)
         gamma, b = own.get("gamma", 0.0), own.get("b", 0.0)

@@ -25,6 +25,7 @@ from ._robot import (
     TOOL_FRAME,
     TOOL_GENERAL,
     TOOL_POINT,
+    TOOL_XYZRPY,
     Robot,
     RobotInfo,
     RobotStructure,
@@ -38,7 +39,7 @@ from ._runtime import require_x64
 _TOP_KEYS = ("name", "angle_unit", "gains", "base", "joint", "tool", "prior", "urdf")
 _BASE_KEYS = ("theta", "r", "xyz", "rpy")
 _JOINT_KEYS = ("type", "alpha", "d", "theta", "r", "beta", "parallel", "k", "qmin", "qmax")
-_TOOL_KEYS = ("name", "alpha", "d", "theta", "r", "gamma", "b", "point")
+_TOOL_KEYS = ("name", "alpha", "d", "theta", "r", "gamma", "b", "point", "xyz", "rpy")
 _PRIOR_CLASSES = ("length", "angle", "gain")
 # Tables kept verbatim through reading and writing (metadata of other tools).
 PASSTHROUGH_TABLES = ("urdf",)
@@ -136,6 +137,16 @@ def _read_tool(tool: dict, where: str, to_rad, source: str, named: bool):
                 "point = [x, y, z]"
             )
         return ToolSpec(name, TOOL_POINT), _triple(tool, "point", where, source)
+    if "xyz" in tool or "rpy" in tool:
+        others = [k for k in tool if k not in ("name", "xyz", "rpy")]
+        if others:
+            raise ValueError(
+                f"{source}: {where} gives xyz/rpy and {others[0]!r}; use one form (xyz/rpy "
+                "for a tool frame anywhere, or alpha, d, theta, r)"
+            )
+        xyz = _triple(tool, "xyz", where, source) if "xyz" in tool else [0.0, 0.0, 0.0]
+        rpy = _triple(tool, "rpy", where, source) if "rpy" in tool else [0.0, 0.0, 0.0]
+        return ToolSpec(name, TOOL_XYZRPY), xyz + [to_rad(a) for a in rpy]
     kind = TOOL_GENERAL if ("gamma" in tool or "b" in tool) else TOOL_FRAME
     values = []
     if kind == TOOL_GENERAL:
@@ -407,6 +418,13 @@ def robot_to_toml(robot: Robot) -> str:
             lines.append(f"name = {_toml_string(tool.name)}")
         if tool.kind == TOOL_POINT:
             lines.append(f"point = {triple(values[f'{k}{t}{suffix}'] for k in 'xyz')}")
+            continue
+        if tool.kind == TOOL_XYZRPY:
+            rpy = (to_unit(values[f"{k}{t}{suffix}"]) for k in ("roll", "pitch", "yaw"))
+            lines += [
+                f"xyz = {triple(values[f'{k}{t}{suffix}'] for k in 'xyz')}",
+                f"rpy = {triple(rpy)}",
+            ]
             continue
         if tool.kind == TOOL_GENERAL:
             lines += [

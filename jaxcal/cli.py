@@ -168,6 +168,15 @@ def cmd_identifiable(args) -> int:
                 doc["general_base"] = general.to_json(args.method)
             else:
                 general = None
+    frames = None
+    if not (args.free or args.fix or args.prefer):
+        from ._calibrate import singular_pose_tools
+        from ._robot import with_xyzrpy_tools
+
+        singular = singular_pose_tools(robot, template.terms)
+        if singular:
+            frames = _analysis(with_xyzrpy_tools(robot, singular), method, context, args)[1]
+            doc["xyzrpy_tools"] = frames.to_json(args.method)
     scale_note = None
     if context.distances:
         plain = _analysis(robot, method, dataclasses.replace(context, distances={}), args, fixed)[1]
@@ -221,6 +230,14 @@ def cmd_identifiable(args) -> int:
             "is not representable; calibrate identifies the base as a general frame "
             "([base] xyz/rpy, the same transform) and writes it so. General base: rank "
             f"{general.rank}, non-identifiable {', '.join(general.non_identifiable) or '-'}"
+        )
+    if frames is not None:
+        print(
+            "note: this KK tool frame lies on the last joint's axis, where nothing tilts it "
+            "about y_n or moves it along y_n, which pose data see; calibrate also fits the "
+            "tools as xyz/rpy frames in frame n and keeps them where the data need them. "
+            f"xyz/rpy tools: rank {frames.rank}, non-identifiable "
+            f"{', '.join(frames.non_identifiable) or '-'}"
         )
     return 0
 
@@ -431,6 +448,10 @@ def _print_calibration(result, report) -> None:
         from ._calibrate import GENERAL_BASE_NOTE
 
         print(f"note: {GENERAL_BASE_NOTE}; the calibrated file has that base")
+    if report.get("tool_form") == "xyzrpy":
+        from ._calibrate import XYZRPY_TOOL_NOTE
+
+        print(f"note: {XYZRPY_TOOL_NOTE}; the calibrated file has those tools ([tool] xyz/rpy)")
     if report.get("fixed"):
         print(f"fixed (--free/--fix): {', '.join(report['fixed'])}")
     for plane in report["planes"]:

@@ -144,10 +144,18 @@ def dgm_one(values, joint_types, q) -> np.ndarray:
             @ rot("z", theta)
             @ trans("z", r)
         )
-    e = len(joint_types) + 1
+    return t @ tool_frame(v, len(joint_types) + 1)
+
+
+def tool_frame(v, e: int) -> np.ndarray:
+    """Frame n -> tool frame e = n+1: an xyz/rpy tool Trans(x, y, z) Rz(yaw) Ry(pitch)
+    Rx(roll) where ``v`` has roll{e} (jaxcal's extension of section 7), else the
+    contract's Rot(z, gamma) Trans(z, b) Rot(x, alpha) Trans(x, d) Rot(z, theta) Trans(z, r)."""
+    if f"roll{e}" in v:
+        t = trans("x", v[f"x{e}"]) @ trans("y", v[f"y{e}"]) @ trans("z", v[f"z{e}"])
+        return t @ rot("z", v[f"yaw{e}"]) @ rot("y", v[f"pitch{e}"]) @ rot("x", v[f"roll{e}"])
     return (
-        t
-        @ rot("z", v.get(f"gamma{e}", 0.0))
+        rot("z", v.get(f"gamma{e}", 0.0))
         @ trans("z", v.get(f"b{e}", 0.0))
         @ rot("x", v[f"alpha{e}"])
         @ trans("x", v[f"d{e}"])
