@@ -358,7 +358,9 @@ def cmd_calibrate(args) -> int:
     if held is not None:
         unknowns, _ = result.problem.split(np.asarray(result.x))
         check = validate(result.robot, held, unknowns=[np.asarray(u) for u in unknowns])
-        before = validate(robot, held, unknowns=None)
+        # The nominal robot in the calibrated robot's form (the same transforms): its
+        # residual program is the one just compiled for the check above.
+        before = validate(result.nominal, held, unknowns=None)
         report["holdout"] = {
             "fraction": args.holdout,
             "seed": args.seed,
