@@ -29,7 +29,6 @@ import numpy as np
 from ._basin import DEGENERATE_MESSAGE, STRATEGIES, applies, fit_is_plausible, robust_host
 from ._host import device_array, take_entries, with_entries
 from ._identifiability import DEFAULT_NULL_TOL, Identifiability, identify_base_parameters
-from ._kinematics import tool_frame_compiled
 from ._measurements import PLANE, POSE, POSITION, Term
 from ._methods import analysis_configs, plane_starts, synthetic_term
 from ._observation import analysis_jacobian
@@ -60,6 +59,7 @@ from ._robot import (
     with_xyzrpy_tools,
 )
 from ._runtime import QUICK_COMPILE, require_x64
+from ._so3 import exp_so3
 from ._solvers import (
     CONVERGED,
     SOLVERS,
@@ -912,14 +912,18 @@ def tool_tilt_score(result: CalibrationResult, tools) -> float:
     for term in problem.terms:
         if term.method == POSE:
             weight = np.asarray(term.weight)
-            joints, term_tools = np.asarray(term.joints), np.asarray(term.tools)
+            term_tools = np.asarray(term.tools)
+            # The model's tool orientations from the fit's own rows, log(R(q) R_measured^T)
+            # (`pose_rows`): no program to compile for them.
+            residual = rows[cursor : cursor + 6 * term.n_configs].reshape(term.n_configs, 6)
+            residual = residual / np.where(weight > 0, weight, 1.0)[:, None]
+            measured = exp_so3(np.asarray(term.targets)[:, 3:], xp=np)
+            model = exp_so3(residual[:, 3:], xp=np) @ measured
             for slot, k in enumerate(tools):
                 mask = term_tools == k
                 if not mask.any():
                     continue
-                rotation, _ = (
-                    np.asarray(a) for a in tool_frame_compiled(robot, joints[mask], tool=k)
-                )
+                rotation = model[mask]
                 tool = tool_transform(robot, k)
                 frame_n = rotation @ tool[:3, :3].T  # world <- frame n, per configuration
                 y = frame_n[:, :, 1]

@@ -530,11 +530,6 @@ def tool_frame(robot: Robot, joints, tool=None) -> tuple[jax.Array, jax.Array]:
     return frame_to_arrays(frame)
 
 
-# Host-side set-up in one compiled program: eagerly, every operation of the DGM compiled a
-# program of its own (~50 of them, 0.8 s of a cold `simulate`; `_host`).
-tool_frame_compiled = jax.jit(tool_frame, static_argnames="tool")
-
-
 def link_frames(robot: Robot, joints, tool=None) -> jax.Array:
     """World-to-frame-j homogeneous transforms for j = 0 .. n+1, shape (..., n + 2, 4, 4).
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._data import Dataset
-from ._kinematics import chain, frame_to_arrays, tool_frame_compiled
+from ._kinematics import chain, frame_to_arrays, tool_frame
 from ._methods import generic_anchor, get_method
 from ._planes import Plane
 from ._robot import Robot
@@ -98,7 +98,7 @@ def simulate_data(
         position = np.empty((len(true_joints), 3))
         for k in tools:
             rows = tool_rows == k
-            r, p = tool_frame_compiled(real, true_joints[rows], tool=k)
+            r, p = _tool_frame_jit(real, true_joints[rows], tool=k)
             rotation[rows], position[rows] = np.asarray(r), np.asarray(p)
         m = len(true_joints)
         if kind == "distance":
@@ -191,7 +191,7 @@ def patch_touches(
         raise ValueError(f"patch_touches: centre {centre.tolist()} must be a finite x, y, z")
 
     def in_patch(joints):
-        rotation, point = (np.asarray(a) for a in tool_frame_compiled(real, joints))
+        rotation, point = (np.asarray(a) for a in _tool_frame_jit(real, joints))
         along = np.abs(rotation[:, :, 2] @ normal)
         on_plane = point - np.outer(point @ normal - plane.offset, normal)
         near = np.linalg.norm(on_plane - centre, axis=1) < radius
@@ -420,8 +420,9 @@ def simulate_traced(
 
 
 _touch_planes_jit = jax.jit(touch_planes, static_argnums=(0, 3, 9))
-# Host-side set-up in one compiled program each: eagerly, every operation compiled a program
-# of its own (`_host`; the DGM's is `tool_frame_compiled`).
+# Host-side set-up in one compiled program each: eagerly, every operation of the DGM compiled
+# a program of its own (~50 of them, 0.8 s of a cold `simulate`; `_host`).
+_tool_frame_jit = jax.jit(tool_frame, static_argnames="tool")
 _exp_so3_jit = jax.jit(exp_so3)
 _log_so3_jit = jax.jit(log_so3)
 _meet_points_jit = jax.jit(meet_points, static_argnums=(0, 4, 5, 9))

@@ -5,25 +5,26 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
-def exp_so3(rotvec):
-    """Rotation matrix (..., 3, 3) of rotation vectors (..., 3) (Rodrigues)."""
-    theta2 = jnp.sum(rotvec**2, axis=-1)[..., None, None]
+def exp_so3(rotvec, xp=jnp):
+    """Rotation matrix (..., 3, 3) of rotation vectors (..., 3) (Rodrigues). ``xp=numpy``
+    computes it on the host (no device programs)."""
+    theta2 = xp.sum(rotvec**2, axis=-1)[..., None, None]
     small = theta2 < 1e-12
-    safe2 = jnp.where(small, 1.0, theta2)
-    theta = jnp.sqrt(safe2)
-    a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
-    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / safe2)
+    safe2 = xp.where(small, 1.0, theta2)
+    theta = xp.sqrt(safe2)
+    a = xp.where(small, 1.0 - theta2 / 6.0, xp.sin(theta) / theta)
+    b = xp.where(small, 0.5 - theta2 / 24.0, (1.0 - xp.cos(theta)) / safe2)
     x, y, z = rotvec[..., 0], rotvec[..., 1], rotvec[..., 2]
-    zero = jnp.zeros_like(x)
-    k = jnp.stack(
+    zero = xp.zeros_like(x)
+    k = xp.stack(
         [
-            jnp.stack([zero, -z, y], axis=-1),
-            jnp.stack([z, zero, -x], axis=-1),
-            jnp.stack([-y, x, zero], axis=-1),
+            xp.stack([zero, -z, y], axis=-1),
+            xp.stack([z, zero, -x], axis=-1),
+            xp.stack([-y, x, zero], axis=-1),
         ],
         axis=-2,
     )
-    eye = jnp.eye(3, dtype=rotvec.dtype)
+    eye = xp.eye(3, dtype=rotvec.dtype)
     return eye + a * k + b * (k @ k)
 
 
