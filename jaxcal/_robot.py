@@ -629,7 +629,7 @@ def with_xyzrpy_tools(robot: Robot, tools=None) -> Robot:
         if k not in chosen:
             values += [own[kind] for kind in tool.parameter_kinds()]
             continue
-        t = _tool_transform(tool.kind, own)
+        t = tool_transform(robot, k)
         r = t[:3, :3]
         pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
         yaw, roll = math.atan2(r[1, 0], r[0, 0]), math.atan2(r[2, 1], r[2, 2])
