@@ -14,6 +14,9 @@ configurations it was not fitted to:
 * simulated, known planes (method 1): the same kind of RX-90 touching four known planes in
   general position (60 touches each, probe noise 10 um), judged the same way; and on three of
   them, where the forms identify as much and `calibrate` keeps the file's form;
+* simulated, a tracker's positions with touches of three unknown planes (one calibration
+  of both data sets, `--add`): the planes take up the base for the touches, the positions
+  still see its sideways registration;
 * measured (with ``--realdata``): the IRB 120 point-1 file with its registration removed (base
   at identity, joint 1 on z0: 0.9 m from the tracker's origin), a quarter of the
   configurations held out (the calibration's own ``--holdout`` figure).
@@ -113,6 +116,37 @@ def known_planes(n_planes: int) -> dict:
     return out
 
 
+def positions_with_touches() -> dict:
+    """A tracker's 40 positions and 120 touches of three unknown planes (10 um noise each):
+    the data sets of one arm calibrated at once (`--add`)."""
+    rx90 = jaxcal.load_robot(jaxcal.bundled_robot_path("rx90"))
+    rng = np.random.default_rng(3)
+    real = registered_off(rx90, rng)
+    low, high = (np.asarray(b) for b in rx90.joint_bounds())
+    fit, held = rng.uniform(low, high, (40, 6)), rng.uniform(low, high, (40, 6))
+    measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (40, 3))
+    positions = jaxcal.position_term(rx90, fit, measured)
+    planes = {
+        k: (tuple(np.asarray(n) / np.linalg.norm(n)), d)
+        for k, (n, d) in KNOWN_PLANES.items()
+        if k < 3
+    }
+    data, used = simulate_data(
+        real, rx90, "plane-unknown", 120, rng, Noise(sensor=1e-5), planes=planes
+    )
+    touches = jaxcal.plane_term(rx90, data.joints, used, True, plane_ids=data.ids)
+    truth = np.asarray(jaxcal.terminal_point(real, held))
+    out = {
+        "robot": "rx90 (simulated), positions + three unknown planes",
+        "kk_base_lever_m": kk_base_lever(rx90),
+        "general_base_sees_more": general_base_sees_more(rx90, (positions, touches)),
+    }
+    for label, regular in (("kk", False), ("general", True)):
+        result = jaxcal.calibrate(rx90, (positions, touches), regular_base=regular)
+        out[label] = figures(result, held, truth)
+    return out
+
+
 def unregistered_irb(root: Path) -> dict:
     """The IRB 120 point-1 file with base and joint 1 at the usual convention (identity)."""
     folder = root / "irb120-wu2015"
@@ -146,7 +180,7 @@ def main() -> None:
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args()
     jaxcal.configure_runtime(cpu_devices=1)
-    rows = [simulated(), known_planes(4), known_planes(3)]
+    rows = [simulated(), known_planes(4), known_planes(3), positions_with_touches()]
     if args.realdata:
         rows.append(unregistered_irb(args.realdata))
     for row in rows:

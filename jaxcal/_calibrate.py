@@ -85,8 +85,12 @@ _OUTLIER_ROUNDS = 5  # reject-and-refit rounds at most (`_outliers`)
 # WEAK_CONDITION, is not excited by the data.
 WEAK_SINE = 1e-4
 WEAK_CONDITION = 1e6
-# After the solve, estimates with a relative standard deviation above this are flagged.
+# After the solve, estimates with a relative standard deviation above this are flagged,
+# unless the standard deviation itself is below FLAG_FLOOR_STD (m, rad or a gain: 10 um at
+# a metre's lever): a parameter known to micrometres is determined even where its value is
+# near zero (a general base's base.y on a robot registered on its file's axis).
 FLAG_RELATIVE_STD = 0.5
+FLAG_FLOOR_STD = 1e-5
 # Empirical-Bayes noise estimate with a prior and no --noise: at most this many solves, until
 # the estimate moves by less than NOISE_TOL (relative).
 _NOISE_ROUNDS = 12
@@ -539,12 +543,17 @@ class CalibrationResult:
         }
 
     def flagged(self) -> list[str]:
-        """Identified names whose relative standard deviation exceeds FLAG_RELATIVE_STD."""
+        """Identified names whose relative standard deviation exceeds FLAG_RELATIVE_STD and
+        whose standard deviation is not below FLAG_FLOOR_STD (robot parameters; the
+        method's unknowns, in their own units, by the relative rule alone)."""
         names = self.problem.parameter_names
         index = {n: i for i, n in enumerate(names)}
+        robot_names = set(self.robot.parameter_names)
         out = []
         for name, std in self.std.items():
             estimate = abs(float(self.x[index[name]]))
+            if name in robot_names and std < FLAG_FLOOR_STD:
+                continue
             if not std <= FLAG_RELATIVE_STD * estimate:
                 out.append(name)
         return out
@@ -797,25 +806,27 @@ GENERAL_BASE_NOTE = (
 
 
 def sees_the_world_frame(term) -> bool:
-    """Whether a term's data are given in the world frame with nothing of their own to
-    identify: a sensor's measurements (position, pose) or known planes (method 1, eq. 7-9),
-    whose coefficients are in that frame. Unknown planes and points carry their own
-    unknowns, which take up the base's motion."""
+    """Whether a term's data locate the robot in the world frame: a sensor's measurements
+    (position, pose), known planes (method 1, eq. 7-9, their coefficients in that frame) or
+    a known anchor. Unknown planes, points and anchors carry unknowns of their own, which
+    take up the base's motion."""
     if term.method in SENSOR_KINDS:
         return True
-    return term.method == PLANE and all(chart == "known" for chart in term.charts)
+    if term.method == PLANE:
+        return any(chart == "known" for chart in term.charts)
+    return term.method == "distance" and term.anchor_known
 
 
 def uses_general_base(robot: Robot, terms, patterns=(), prior=None) -> bool:
-    """Whether `calibrate` identifies the base as a general frame (`with_general_base`, the
-    regular form of INTERFACE.md section 7): every term sees the world frame
-    (`sees_the_world_frame`: position, pose, known planes), the file's KK base is singular
-    there (`kk_base_lever` below BASE_LEVER_TOL: a registration off sideways is not
-    representable), and no pattern, preference or per-parameter prior names theta0 or r0
-    (the file form's own names). Data mixed with unknown planes or points keep the file's
-    form (its base names), where the planes' or points' unknowns take up much of the base's
-    motion."""
-    if not terms or not all(sees_the_world_frame(t) for t in terms):
+    """Whether `calibrate` may identify the base as a general frame (`with_general_base`,
+    the regular form of INTERFACE.md section 7): some term sees the world frame
+    (`sees_the_world_frame`: position, pose, known planes, a known anchor; the others, with
+    unknowns of their own, may come along: a tracker's positions with plane touches), the
+    file's KK base is singular there (`kk_base_lever` below BASE_LEVER_TOL: a registration
+    off sideways is not representable), and no pattern, preference or per-parameter prior
+    names theta0 or r0 (the file form's own names). Beyond a sensor's data alone,
+    `general_base_sees_more` decides by the structural ranks."""
+    if not any(sees_the_world_frame(t) for t in terms):
         return False
     if kk_base_lever(robot) >= BASE_LEVER_TOL:
         return False
@@ -829,13 +840,14 @@ def uses_general_base(robot: Robot, terms, patterns=(), prior=None) -> bool:
 
 def general_base_sees_more(robot: Robot, terms, free=None, fix=None, seed: int = 0) -> bool:
     """Whether the data see more through the general base than through the file's singular
-    KK base (`uses_general_base` holding): always for a sensor's data, which see a sideways
-    registration; for known planes only when the general form's structural rank is higher,
-    as with four planes or more, where the base's three translations and the arm's scale
-    are told apart (on three planes or fewer a scale change of the arm moves each plane's
-    touches by a constant, which base translations do too, so both forms identify as much
-    and the file's form is kept). Both analyses use the same synthetic touches (the forms
-    have the same terminal points)."""
+    KK base (`uses_general_base` holding): always for a sensor's data alone, which see a
+    sideways registration; otherwise only when the general form's structural rank is
+    higher: a sensor's data with plane touches or points (rank +1, the sideways
+    translation), or four known planes or more, where the base's three translations and
+    the arm's scale are told apart (on three planes or fewer a scale change of the arm moves
+    each plane's touches by a constant, which base translations do too, so both forms
+    identify as much and the file's form is kept). Both analyses use the same synthetic
+    terms (the forms have the same terminal points)."""
     if all(t.method in SENSOR_KINDS for t in terms):
         return True
     general = with_general_base(robot)
@@ -1035,12 +1047,13 @@ def calibrate(
             with restarts, a change of representative back to the base set, a polish); the
             plain solve elsewhere. ``"plain"``: Levenberg-Marquardt / Gauss-Newton over the
             base set from the nominal robot, nothing else.
-        regular_base: with position, pose or known-plane data only (the world frame) and a
-            KK base that puts joint 1's axis on z0 (`uses_general_base`; known planes only
-            where that sees more, `general_base_sees_more`), identify the base as the general
-            frame of the same transform (`with_general_base`: ``[base] xyz/rpy``, the regular
-            form of INTERFACE.md section 7, where the KK base cannot move joint 1's axis
-            sideways: a tracker frame's registration is then not representable). The
+        regular_base: with data that see the world frame (position, pose, known planes) and
+            a KK base that puts joint 1's axis on z0 (`uses_general_base`; beyond a sensor's
+            data alone, only where that sees more, `general_base_sees_more`), identify the
+            base as the general frame of the same transform (`with_general_base`:
+            ``[base] xyz/rpy``, the regular form of INTERFACE.md section 7, where the KK
+            base cannot move joint 1's axis sideways: a tracker frame's registration is
+            then not representable). The
             calibrated robot has the general base, joint 1's parameters are regrouped into
             it, and ``base_form`` says "general". Not applied when ``identifiability`` is
             given or ``free``, ``fix``, ``prefer`` or a per-parameter prior names theta0 or r0.

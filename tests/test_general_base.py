@@ -109,11 +109,12 @@ def test_naming_the_kk_base_keeps_the_file_form(rx90, registered_off_sideways):
     assert not uses_general_base(rx90, (term,), patterns=["theta0"])
     assert not uses_general_base(rx90, (term,), prior={"r0": 0.01})
     assert jaxcal.calibrate(rx90, term, free="theta*,r0").base_form == "file"
-    # Unknown planes and points (alone or with sensor data) keep the file's form and its
-    # names; known planes are in the world frame, as a sensor's data are.
+    # Unknown planes alone keep the file's form and its names (their coefficients take up
+    # the base); with a sensor's data, or as known planes (in the world frame), the base
+    # may switch, as far as the ranks say (`general_base_sees_more`).
     plane = jaxcal.plane_term(rx90, np.zeros((3, 6)), {0: ((0.0, 0.0, 1.0), 0.5)}, True)
     assert not uses_general_base(rx90, (plane,))
-    assert not uses_general_base(rx90, (term, plane))
+    assert uses_general_base(rx90, (term, plane))
     known = jaxcal.plane_term(rx90, np.zeros((3, 6)), {0: ((0.0, 0.0, 1.0), 0.5)}, False)
     assert uses_general_base(rx90, (known,)) and uses_general_base(rx90, (term, known))
 
@@ -259,3 +260,41 @@ def test_four_known_planes_are_calibrated_with_the_general_base(
     kk = jaxcal.calibrate(rx90, term, regular_base=False)
     assert kk.base_form == "file" and kk.rms_after > 1e-5
     assert _held_out_error(kk.robot, held, truth) > 1e-3
+
+
+def test_tracker_positions_with_plane_touches_use_the_general_base(
+    rx90, touches_registered_off_sideways
+):
+    """The use case of several data sets on one arm (`--add`): a tracker's positions and
+    touches of unknown planes. The planes' coefficients take up the base for the
+    touches, but the positions see its sideways registration: rank +1 in the general form."""
+    real, data, planes, held, truth = touches_registered_off_sideways
+    rng = np.random.default_rng(9)
+    low, high = (np.asarray(b) for b in rx90.joint_bounds())
+    fit = rng.uniform(low, high, (40, 6))
+    measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-6, (40, 3))
+    positions = jaxcal.position_term(rx90, fit, measured)
+    # The fixture's touches, their planes now unknown (initial coefficients: the true ones).
+    touches = jaxcal.plane_term(rx90, data.joints, planes, True, plane_ids=data.ids)
+    assert not uses_general_base(rx90, (touches,))
+    result = jaxcal.calibrate(rx90, (positions, touches))
+    assert result.status == "converged" and result.base_form == "general"
+    assert _held_out_error(result.robot, held, truth) < 2e-5  # noise 1e-6 m
+    # (The file's KK form converges millimetres off: `benchmarks/general_base.py`.)
+
+
+def test_a_registration_on_the_files_axis_is_not_flagged_as_poorly_determined(rx90):
+    """A KK robot off nominal only in its KK parameters: the general base's base.y (the
+    sideways registration; d1's error lies along x) comes out near zero, known to
+    micrometres. Relative to its tiny value the standard deviation is large, but it is not
+    poorly determined (FLAG_FLOOR_STD)."""
+    rng = np.random.default_rng(11)
+    real = perturb(rx90, ErrorScale(5e-4, 5e-4), rng)
+    low, high = (np.asarray(b) for b in rx90.joint_bounds())
+    fit = rng.uniform(low, high, (80, 6))
+    measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (80, 3))
+    result = jaxcal.calibrate(rx90, jaxcal.position_term(rx90, fit, measured))
+    assert result.base_form == "general"
+    estimate = float(result.robot.as_dict()["base.y"])
+    assert result.std["base.y"] < 1e-5 and result.std["base.y"] > 0.5 * abs(estimate)
+    assert "base.y" not in result.flagged()
