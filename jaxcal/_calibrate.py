@@ -824,7 +824,7 @@ def uses_general_base(robot: Robot, terms, patterns=(), prior=None) -> bool:
     unknowns of their own, may come along: a tracker's positions with plane touches), the
     file's KK base is singular there (`kk_base_lever` below BASE_LEVER_TOL: a registration
     off sideways is not representable), and no pattern, preference or per-parameter prior
-    names theta0 or r0 (the file form's own names). Beyond a sensor's data alone,
+    names theta0 or r0 (the file form's own names). Without a sensor's data,
     `general_base_sees_more` decides by the structural ranks."""
     if not any(sees_the_world_frame(t) for t in terms):
         return False
@@ -840,15 +840,17 @@ def uses_general_base(robot: Robot, terms, patterns=(), prior=None) -> bool:
 
 def general_base_sees_more(robot: Robot, terms, free=None, fix=None, seed: int = 0) -> bool:
     """Whether the data see more through the general base than through the file's singular
-    KK base (`uses_general_base` holding): always for a sensor's data alone, which see a
-    sideways registration; otherwise only when the general form's structural rank is
-    higher: a sensor's data with plane touches or points (rank +1, the sideways
-    translation), or four known planes or more, where the base's three translations and
-    the arm's scale are told apart (on three planes or fewer a scale change of the arm moves
-    each plane's touches by a constant, which base translations do too, so both forms
-    identify as much and the file's form is kept). Both analyses use the same synthetic
-    terms (the forms have the same terminal points)."""
-    if all(t.method in SENSOR_KINDS for t in terms):
+    KK base (`uses_general_base` holding): always with a sensor's data (position, pose),
+    alone or with plane touches or points, which see a sideways registration (measured:
+    RX-90 positions with three unknown planes, rank 33 -> 34); without them only when the
+    general form's structural rank is higher, as with four known planes or more, where the
+    base's three translations and the arm's scale are told apart (on three planes or fewer a
+    scale change of the arm moves each plane's touches by a constant, which base
+    translations do too, so both forms identify as much and the file's form is kept). Both
+    analyses use the same synthetic terms (the forms have the same terminal points)."""
+    # A sensor's rows see every rigid motion of the base, the one the KK form lacks too
+    # (`kk_base_lever` 0), whatever else comes with them: the general rank is higher.
+    if any(t.method in SENSOR_KINDS for t in terms):
         return True
     general = with_general_base(robot)
     problem = Problem(robot.structure, tuple(terms))
