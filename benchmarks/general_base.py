@@ -60,15 +60,20 @@ def registered_off(rx90, rng) -> jaxcal.Robot:
     return real.with_params(params)
 
 
+def tracker_positions(rx90, real, rng, n: int):
+    """``n`` positions of ``real`` with 10 um noise as a term of ``rx90``, then 40
+    configurations to hold out and the real robot's points there."""
+    low, high = (np.asarray(b) for b in rx90.joint_bounds())
+    fit, held = rng.uniform(low, high, (n, 6)), rng.uniform(low, high, (40, 6))
+    measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (n, 3))
+    truth = np.asarray(jaxcal.terminal_point(real, held))
+    return jaxcal.position_term(rx90, fit, measured), held, truth
+
+
 def simulated() -> dict:
     rx90 = jaxcal.load_robot(jaxcal.bundled_robot_path("rx90"))
     rng = np.random.default_rng(3)
-    real = registered_off(rx90, rng)
-    low, high = (np.asarray(b) for b in rx90.joint_bounds())
-    fit, held = rng.uniform(low, high, (80, 6)), rng.uniform(low, high, (40, 6))
-    measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (80, 3))
-    term = jaxcal.position_term(rx90, fit, measured)
-    truth = np.asarray(jaxcal.terminal_point(real, held))
+    term, held, truth = tracker_positions(rx90, registered_off(rx90, rng), rng, 80)
     out = {"robot": "rx90 (simulated)", "kk_base_lever_m": kk_base_lever(rx90)}
     for label, regular in (("kk", False), ("general", True)):
         out[label] = figures(jaxcal.calibrate(rx90, term, regular_base=regular), held, truth)
@@ -122,10 +127,7 @@ def positions_with_touches() -> dict:
     rx90 = jaxcal.load_robot(jaxcal.bundled_robot_path("rx90"))
     rng = np.random.default_rng(3)
     real = registered_off(rx90, rng)
-    low, high = (np.asarray(b) for b in rx90.joint_bounds())
-    fit, held = rng.uniform(low, high, (40, 6)), rng.uniform(low, high, (40, 6))
-    measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (40, 3))
-    positions = jaxcal.position_term(rx90, fit, measured)
+    positions, held, truth = tracker_positions(rx90, real, rng, 40)
     planes = {
         k: (tuple(np.asarray(n) / np.linalg.norm(n)), d)
         for k, (n, d) in KNOWN_PLANES.items()
@@ -135,7 +137,6 @@ def positions_with_touches() -> dict:
         real, rx90, "plane-unknown", 120, rng, Noise(sensor=1e-5), planes=planes
     )
     touches = jaxcal.plane_term(rx90, data.joints, used, True, plane_ids=data.ids)
-    truth = np.asarray(jaxcal.terminal_point(real, held))
     out = {
         "robot": "rx90 (simulated), positions + three unknown planes",
         "kk_base_lever_m": kk_base_lever(rx90),
