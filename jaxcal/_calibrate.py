@@ -399,6 +399,7 @@ class CalibrationResult:
     row_scale: float = 1.0
     tool_form: str = "file"
     base_form: str = "file"
+    held_tool_tilt: float | None = None
     strategy: str = "plain"
     search: dict | None = None
     moved_non_identifiable: tuple = ()
@@ -526,6 +527,7 @@ class CalibrationResult:
             "tools": [t for t in tools if t] if any(tools) else [],
             "tool_form": self.tool_form,
             "base_form": self.base_form,
+            "held_tool_tilt_score": self.held_tool_tilt,
             "strategy": self.strategy,
             "search": dict(self.search) if self.search is not None else None,
             "moved_non_identifiable": list(self.moved_non_identifiable),
@@ -1095,6 +1097,21 @@ def calibrate(
             result, base_form="general", message=f"{result.message} ({GENERAL_BASE_NOTE})"
         )
     singular = singular_pose_tools(robot, terms, patterns, prior) if regular_tools else ()
+    held_back = ()
+    if regular_tools and identifiability is None and not singular:
+        held_back = singular_pose_tools(robot, terms)
+    if held_back:
+        # The user's names keep the file's tool form: fit it, and say whether the pose data
+        # ask for the tilt it cannot take (`tool_tilt_score`), so the user can drop them.
+        result = calibrate(
+            robot, terms, solver=solver, options=options, prefer=prefer, seed=seed,
+            loss=loss, allow_weak_data=allow_weak_data, free=free, fix=fix, prior=prior,
+            noise=noise, plausible=plausible, regular_tools=False, strategy=strategy,
+            outliers=outliers, regular_base=False,
+        )  # fmt: skip
+        if result.rms_after > EXACT_FIT_RMS:
+            result = dataclasses.replace(result, held_tool_tilt=tool_tilt_score(result, held_back))
+        return result
     if singular and identifiability is None:
         # Pose data see the tool's orientation: fit the file's tool form and the xyz/rpy
         # frames (regular everywhere), and keep the latter only where the data need it.

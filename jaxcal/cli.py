@@ -491,6 +491,17 @@ def _print_calibration(result, report) -> None:
             f"warning: relative standard deviation above 50% for "
             f"{', '.join(report['flagged'])} (poorly determined by these data)"
         )
+    from ._calibrate import TOOL_SCORE_SCREEN
+
+    tilt = report.get("held_tool_tilt_score")
+    if tilt is not None and tilt > TOOL_SCORE_SCREEN:
+        print(
+            f"warning: the pose data ask for a tool tilt about y_n or a shift along y_n "
+            f"(score {tilt:.3g}, over {TOOL_SCORE_SCREEN:g}) that the file's KK tool on the "
+            "last joint's axis cannot take; --prior, --free, --fix or --prefer name its "
+            "parameters, so its form was kept: leave them out to let calibrate fit the tool "
+            "as an xyz/rpy frame"
+        )
 
 
 def _rejected_line(rejected: list[dict]) -> str:

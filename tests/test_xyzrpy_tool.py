@@ -109,6 +109,15 @@ def test_a_tilted_tool_is_calibrated_as_an_xyzrpy_frame(puma, tilted_tool):
     assert tool_tilt_score(kk, (0,)) > 10 * TOOL_SCORE_SCREEN
 
 
+def test_naming_the_tool_keeps_its_form_and_says_what_the_data_ask(puma, tilted_tool):
+    """A prior on alpha7 keeps the file's KK tool (the user's names), but the calibration
+    reports the score of the tilt it cannot take, and the command line warns."""
+    term, _, _ = tilted_tool
+    result = jaxcal.calibrate(puma, term, prior={"alpha7": 0.01})
+    assert result.tool_form == "file" and result.held_tool_tilt > 10 * TOOL_SCORE_SCREEN
+    assert result.report("pose")["held_tool_tilt_score"] == result.held_tool_tilt
+
+
 def test_a_kk_tool_that_fits_keeps_the_file_form(puma):
     """A real tool the file's form represents: the xyz/rpy frames explain no more (the F test
     of their two more directions), so the file's form and names are kept."""
@@ -147,11 +156,18 @@ def test_the_command_line_writes_and_reads_xyzrpy_tools(tmp_path, puma, tilted_t
     code, out, err = cli("calibrate", robot_path, data, "--method", "pose", "--out", cal,
                          "--report", report)  # fmt: skip
     assert code == 0, err
+    assert "ask for a tool tilt" not in out
     assert json.loads(report.read_text())["tool_form"] == "xyzrpy" and "[tool] xyz/rpy" in out
     text = cal.read_text()
     assert "xyz = [" in text.split("[tool]")[1] and "rpy = [" in text.split("[tool]")[1]
     position, angle = _pose_errors(jaxcal.load_robot(cal), held, truth)
     assert position < 5e-5 and angle < 5e-5
+    held_cal, held_report = tmp_path / "held.toml", tmp_path / "held.json"
+    code, out, err = cli("calibrate", robot_path, data, "--method", "pose", "--out", held_cal,
+                         "--report", held_report, "--fix", "alpha7")  # fmt: skip
+    assert code == 0, err
+    assert json.loads(held_report.read_text())["tool_form"] == "file"
+    assert "ask for a tool tilt about y_n" in out and "xyz/rpy frame" in out
 
 
 @pytest.mark.parametrize(
