@@ -1100,27 +1100,23 @@ def calibrate(
     held_back = ()
     if regular_tools and identifiability is None and not singular:
         held_back = singular_pose_tools(robot, terms)
+    # The tool forms' own calibrations (the base already decided, no further tool forms).
+    kwargs = dict(
+        solver=solver, options=options, prefer=prefer, seed=seed, loss=loss,
+        allow_weak_data=allow_weak_data, free=free, fix=fix, prior=prior, noise=noise,
+        plausible=plausible, regular_tools=False, strategy=strategy, outliers=outliers,
+        regular_base=False,
+    )  # fmt: skip
     if held_back:
         # The user's names keep the file's tool form: fit it, and say whether the pose data
         # ask for the tilt it cannot take (`tool_tilt_score`), so the user can drop them.
-        result = calibrate(
-            robot, terms, solver=solver, options=options, prefer=prefer, seed=seed,
-            loss=loss, allow_weak_data=allow_weak_data, free=free, fix=fix, prior=prior,
-            noise=noise, plausible=plausible, regular_tools=False, strategy=strategy,
-            outliers=outliers, regular_base=False,
-        )  # fmt: skip
+        result = calibrate(robot, terms, **kwargs)
         if result.rms_after > EXACT_FIT_RMS:
             result = dataclasses.replace(result, held_tool_tilt=tool_tilt_score(result, held_back))
         return result
     if singular and identifiability is None:
         # Pose data see the tool's orientation: fit the file's tool form and the xyz/rpy
         # frames (regular everywhere), and keep the latter only where the data need it.
-        kwargs = dict(
-            solver=solver, options=options, prefer=prefer, seed=seed, loss=loss,
-            allow_weak_data=allow_weak_data, free=free, fix=fix, prior=prior, noise=noise,
-            plausible=plausible, regular_tools=False, strategy=strategy, outliers=outliers,
-            regular_base=False,
-        )  # fmt: skip
         file_form = calibrate(robot, terms, **kwargs)
         if file_form.status == "converged" and (
             file_form.rms_after <= EXACT_FIT_RMS
