@@ -93,6 +93,14 @@ def cli(*argv) -> tuple[int, str, str]:
     return code, out.getvalue(), err.getvalue()
 
 
+def with_values(robot, **values):
+    """``robot`` with the named parameters set to ``values`` (names as in the contract)."""
+    params = np.asarray(robot.params).copy()
+    for name, value in values.items():
+        params[robot.structure.index[name]] = value
+    return robot.with_params(params)
+
+
 def simulate_argv(robot, method: str, data, truth, *extra) -> list:
     """``jaxcal simulate`` of ``N_ROWS`` configurations, with the method's usual options."""
     return [

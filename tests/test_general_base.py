@@ -12,19 +12,12 @@ import math
 import numpy as np
 import numpy_oracle as oracle
 import pytest
-from props_support import cli
+from props_support import cli, with_values
 
 import jaxcal
 from jaxcal._calibrate import general_base_sees_more, uses_general_base
 from jaxcal._robot import BASE_LEVER_TOL, kk_base_lever, with_general_base
 from jaxcal._simulate import ErrorScale, Noise, perturb, simulate_data
-
-
-def _with(robot, **values):
-    params = np.asarray(robot.params).copy()
-    for name, value in values.items():
-        params[robot.structure.index[name]] = value
-    return robot.with_params(params)
 
 
 def _frame_one(robot) -> np.ndarray:
@@ -34,7 +27,7 @@ def _frame_one(robot) -> np.ndarray:
 
 
 def test_the_general_base_is_the_same_transform(rx90, puma):
-    for robot in (rx90, _with(puma, theta0=0.4, r0=0.3)):
+    for robot in (rx90, with_values(puma, theta0=0.4, r0=0.3)):
         general = with_general_base(robot)
         assert general.structure.base == "frame"
         np.testing.assert_allclose(_frame_one(general), _frame_one(robot), atol=1e-15)
@@ -52,7 +45,8 @@ def test_the_kk_base_lever_in_closed_form(rx90, puma):
     singular value of delta / sqrt(2) for small delta. The PUMA's placed base is regular."""
     assert kk_base_lever(rx90) == pytest.approx(0.0, abs=1e-9)
     for delta in (1e-4, 1e-3):
-        assert kk_base_lever(_with(rx90, d1=delta)) == pytest.approx(delta / math.sqrt(2), 1e-3)
+        lever = kk_base_lever(with_values(rx90, d1=delta))
+        assert lever == pytest.approx(delta / math.sqrt(2), 1e-3)
     assert kk_base_lever(puma) > BASE_LEVER_TOL
     assert kk_base_lever(with_general_base(rx90)) == math.inf
 
@@ -65,7 +59,7 @@ def registered_off_sideways(rx90):
     rng = np.random.default_rng(3)
     real = perturb(with_general_base(rx90), ErrorScale(5e-4, 5e-4), rng)
     v = real.as_dict()
-    real = _with(
+    real = with_values(
         real,
         **{
             "base.x": v["base.x"] + 0.002,
@@ -155,7 +149,7 @@ def test_a_far_registration_is_named_and_its_suggested_prior_converges(rx90):
     rng = np.random.default_rng(8)
     general = with_general_base(rx90)
     v = general.as_dict()
-    real = _with(general, **{"base.x": 0.4, "base.y": -0.3, "base.yaw": v["base.yaw"] + 1.0})
+    real = with_values(general, **{"base.x": 0.4, "base.y": -0.3, "base.yaw": v["base.yaw"] + 1.0})
     low, high = (np.asarray(b) for b in rx90.joint_bounds())
     fit, held = rng.uniform(low, high, (60, 6)), rng.uniform(low, high, (30, 6))
     measured = np.asarray(jaxcal.terminal_point(real, fit)) + rng.normal(0, 1e-5, (60, 3))
@@ -196,7 +190,7 @@ def touches_registered_off_sideways(rx90):
     rng = np.random.default_rng(3)
     real = perturb(with_general_base(rx90), ErrorScale(5e-4, 5e-4), rng)
     v = real.as_dict()
-    real = _with(real, **{"base.x": v["base.x"] + 0.002, "base.y": v["base.y"] + 0.003,
+    real = with_values(real, **{"base.x": v["base.x"] + 0.002, "base.y": v["base.y"] + 0.003,
                           "base.yaw": v["base.yaw"] + 0.003})  # fmt: skip
     data, planes = simulate_data(
         real, rx90, "plane-known", 160, rng, Noise(sensor=1e-6), planes=KNOWN_PLANES

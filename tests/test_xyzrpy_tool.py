@@ -13,20 +13,13 @@ import math
 import numpy as np
 import numpy_oracle as oracle
 import pytest
-from props_support import cli
+from props_support import cli, with_values
 
 import jaxcal
 from jaxcal._calibrate import TOOL_SCORE_SCREEN, singular_pose_tools, tool_tilt_score
 from jaxcal._robot import TOOL_LEVER_TOL, kk_tool_lever, with_point_tools, with_xyzrpy_tools
 from jaxcal._simulate import ErrorScale, perturb
 from jaxcal._so3 import log_so3
-
-
-def _with(robot, **values):
-    params = np.asarray(robot.params).copy()
-    for name, value in values.items():
-        params[robot.structure.index[name]] = value
-    return robot.with_params(params)
 
 
 def _oracle_poses(robot, q) -> np.ndarray:
@@ -60,7 +53,7 @@ def test_the_kk_tool_lever(puma, rx90):
     tilted 0.3 rad with an offset the frame moves every way; a point has no frame."""
     assert kk_tool_lever(rx90) == pytest.approx(0.0, abs=1e-9)
     assert kk_tool_lever(puma) == pytest.approx(0.0, abs=1e-9)
-    assert kk_tool_lever(_with(puma, alpha7=0.3)) > TOOL_LEVER_TOL
+    assert kk_tool_lever(with_values(puma, alpha7=0.3)) > TOOL_LEVER_TOL
     assert kk_tool_lever(with_point_tools(puma)) == math.inf
     assert kk_tool_lever(with_xyzrpy_tools(puma)) == math.inf
 
@@ -73,7 +66,7 @@ def tilted_tool(puma):
     rng = np.random.default_rng(4)
     real = with_xyzrpy_tools(perturb(puma, ErrorScale(5e-4, 5e-4), rng))
     v = real.as_dict()
-    real = _with(real, pitch7=v["pitch7"] + 0.003, y7=v["y7"] + 0.002)
+    real = with_values(real, pitch7=v["pitch7"] + 0.003, y7=v["y7"] + 0.002)
     low, high = (np.asarray(b) for b in puma.joint_bounds())
     fit, held = rng.uniform(low, high, (60, 6)), rng.uniform(low, high, (40, 6))
     frames = _oracle_poses(real, fit)
