@@ -100,16 +100,21 @@ def load_data(
     method: str,
     joint_unit: str = "rad",
     check_joints: bool = True,
+    tool: str | None = None,
 ) -> Dataset:
     """Read a data file for ``method``; every mistake is a one-line ValueError with the fix.
 
     ``check_joints``: refuse readings outside the robot's ranges (see
-    `check_joint_readings`); False turns the check off.
+    `check_joint_readings`); False turns the check off. ``tool``: the tool of the rows without
+    a ``tool`` cell (an empty cell, or a file without the column); default the first tool
+    (INTERFACE.md section 7). Why: one file per target, as a tracker's software writes them,
+    goes into a calibration of several tools without editing the file.
     """
     spec = get_method(method)
     if joint_unit not in ("rad", "deg"):
         raise ValueError(f"joint unit must be 'rad' or 'deg', not {joint_unit!r}")
     path = Path(path)
+    default_tool = 0 if tool is None else _tool_index(robot, tool, f"{path}:")
     text = read_user_file(path, "data", ".csv")
 
     # Split on newlines only, so line numbers are the file's (splitlines also breaks at form
@@ -189,7 +194,10 @@ def load_data(
     if check_joints:
         check_joint_readings(robot, joints, str(path), joint_unit)
     targets = table[:, [col[c] for c in spec.columns]]
-    tools = _tool_indices(robot, tool_cells, path) if tool_at is not None else None
+    if tool_at is not None:
+        tools = _tool_indices(robot, tool_cells, path, default_tool)
+    else:
+        tools = None if tool is None else np.full(len(rows), default_tool, dtype=np.int32)
     ids = None
     if id_col and id_col in col:
         raw = table[:, col[id_col]]
@@ -208,25 +216,30 @@ def load_data(
     return Dataset(method, joints, targets, ids, tools)
 
 
-def _tool_indices(robot: Robot, cells, path) -> np.ndarray:
-    """The ``tool`` column as tool indices: an empty cell means the first tool."""
-    names = robot.structure.tool_names
-    out = np.zeros(len(cells), dtype=np.int32)
+def _tool_indices(robot: Robot, cells, path, default: int = 0) -> np.ndarray:
+    """The ``tool`` column as tool indices: an empty cell means the tool ``default``."""
+    out = np.full(len(cells), default, dtype=np.int32)
     for i, (number, cell) in enumerate(cells):
-        if cell == "":
-            continue
-        if cell not in names:
-            known = [n for n in names if n]
-            close = difflib.get_close_matches(cell, known, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            listed = (
-                f"its tools are {', '.join(known)}"
-                if known
-                else "it has one unnamed [tool]; name tools with [[tool]] tables"
-            )
-            raise ValueError(f"{path}:{number}: the robot has no tool {cell!r}{hint}; {listed}")
-        out[i] = names.index(cell)
+        if cell != "":
+            out[i] = _tool_index(robot, cell, f"{path}:{number}:")
     return out
+
+
+def _tool_index(robot: Robot, name: str, where: str) -> int:
+    """The index of the robot's tool ``name``; a one-line ValueError (``where`` first) that
+    lists the tools when there is none of that name."""
+    names = robot.structure.tool_names
+    if name in names and name:
+        return names.index(name)
+    known = [n for n in names if n]
+    close = difflib.get_close_matches(name, known, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    listed = (
+        f"its tools are {', '.join(known)}"
+        if known
+        else "it has one unnamed [tool]; name tools with [[tool]] tables"
+    )
+    raise ValueError(f"{where} the robot has no tool {name!r}{hint}; {listed}")
 
 
 def format_data(

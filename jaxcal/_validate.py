@@ -230,14 +230,41 @@ def holdout_units(term: Term) -> np.ndarray:
     return units.reshape(-1)
 
 
-def holdout_rows(terms, fraction: float, rng: np.random.Generator):
-    """Per term, (training rows, held-out rows): indices of its configurations, a random
-    ``fraction`` of its units (configurations, or point groups) held out."""
-    if not 0.0 < fraction < 1.0:
-        raise ValueError(f"--holdout {fraction}: give a fraction between 0 and 1 (e.g. 0.2)")
+def _shared_units(terms) -> list[np.ndarray]:
+    """`holdout_units` numbered across the terms: configurations of other methods with the
+    same joint readings share one unit (one file per tool, measured at the same readings),
+    each term's point groups are units of their own."""
+    readings = [np.asarray(t.joints) for t in terms if t.method != POINT]
+    shared = iter(())
+    next_unit = 0
+    if readings:
+        _, inverse = np.unique(np.concatenate(readings), axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        shared = iter(np.split(inverse, np.cumsum([r.shape[0] for r in readings])[:-1]))
+        next_unit = int(inverse.max()) + 1
     out = []
     for term in terms:
-        units = holdout_units(term)
+        if term.method != POINT:
+            out.append(next(shared))
+            continue
+        _, local = np.unique(holdout_units(term), return_inverse=True)
+        local = local.reshape(-1)
+        out.append(next_unit + local)
+        next_unit += int(local.max()) + 1
+    return out
+
+
+def holdout_rows(terms, fraction: float, rng: np.random.Generator):
+    """Per term, (training rows, held-out rows): indices of its configurations, a random
+    ``fraction`` of its units (configurations, or point groups) held out. A configuration
+    with rows in several terms (the same joint readings: one file per tool) is held out of
+    all of them or of none: term by term, a term's share is drawn among its configurations
+    not already held out through an earlier one."""
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"--holdout {fraction}: give a fraction between 0 and 1 (e.g. 0.2)")
+    held: set[int] = set()
+    masks = []
+    for term, units in zip(terms, _shared_units(terms), strict=True):
         unique = np.unique(units)
         n_held = int(round(fraction * unique.size))
         minimum_train = 2 if term.method == POINT else 1
@@ -247,8 +274,14 @@ def holdout_rows(terms, fraction: float, rng: np.random.Generator):
                 f"{' (point groups)' if term.method == POINT else ''} cannot be split; give "
                 "more data or another fraction"
             )
-        chosen = rng.choice(unique, size=n_held, replace=False)
-        mask = np.isin(units, chosen)
+        already = np.isin(unique, list(held))
+        more = n_held - int(already.sum())
+        if more > 0:
+            held.update(int(u) for u in rng.choice(unique[~already], size=more, replace=False))
+        masks.append(units)
+    out = []
+    for units in masks:
+        mask = np.isin(units, list(held))
         out.append((np.flatnonzero(~mask), np.flatnonzero(mask)))
     return out
 

@@ -245,29 +245,37 @@ def cmd_identifiable(args) -> int:
 # ----------------------------------------------------------------------------- calibrate
 
 
-def _parse_extra(spec: str) -> tuple[str, str, float]:
-    """``METHOD:FILE[:WEIGHT]`` for --add."""
+def _parse_extra(spec: str) -> tuple[str, str, float, str | None]:
+    """``METHOD:FILE[:WEIGHT][:tool=NAME]`` for --add."""
     parts = spec.split(":")
+    tool = None
+    if len(parts) > 2 and parts[-1].startswith("tool="):
+        tool = parts.pop()[len("tool=") :]
+        if not tool:
+            raise UsageError(f"--add {spec!r}: tool= needs a tool name of the robot file")
     if len(parts) not in (2, 3):
-        raise UsageError(f"--add {spec!r}: give METHOD:FILE or METHOD:FILE:WEIGHT")
+        raise UsageError(
+            f"--add {spec!r}: give METHOD:FILE, METHOD:FILE:WEIGHT, or either with :tool=NAME"
+        )
     weight = 1.0
     if len(parts) == 3:
         weight = floats(parts[2], "--add weight", (1,))[0]
         if weight <= 0:
             raise UsageError(f"--add {spec!r}: the weight must be positive")
-    return parts[0], parts[1], weight
+    return parts[0], parts[1], weight, tool
 
 
 def _load_terms(args, robot, method_names_files, context):
-    """Terms of the data files [(method, path, weight)]; problems found in the data (not the
-    options) name the file."""
+    """Terms of the data files [(method, path, weight, tool)] (tool: the rows' tool where the
+    file names none, None for the first); problems found in the data (not the options) name
+    the file."""
     from ._data import load_data
 
     terms = []
-    for name, path, weight in method_names_files:
+    for name, path, weight, tool in method_names_files:
         method = _method(name)
         dataset = load_data(
-            path, robot, name, args.joint_unit, check_joints=not args.no_joint_check
+            path, robot, name, args.joint_unit, check_joints=not args.no_joint_check, tool=tool
         )
         try:
             terms.append(method.build_term(robot, dataset, context, weight))
@@ -310,7 +318,7 @@ def cmd_calibrate(args) -> int:
     if args.noise is not None:
         positive(args.noise, "--noise")
     extras = [_parse_extra(s) for s in (args.add or [])]
-    for name, _, _ in extras:
+    for name, *_ in extras:
         _method(name)
     inputs = [args.robot, args.data] + [e[1] for e in extras]
     check_outputs(inputs, [args.out, args.report, getattr(args, "html", None)], args.force)
@@ -320,7 +328,7 @@ def cmd_calibrate(args) -> int:
     plausible = _plausibility(args)
     robot = load_robot(args.robot)
     context = _context(args, methods=[args.method] + [e[0] for e in extras])
-    sources = [(args.method, args.data, args.weight)] + extras
+    sources = [(args.method, args.data, args.weight, args.tool)] + extras
     terms = _load_terms(args, robot, sources, context)
     held = None
     # Per term, the data file's row of each configuration fitted (for naming outliers).
@@ -539,7 +547,7 @@ def cmd_validate(args) -> int:
 
     robot = load_robot(args.robot)
     context = _context(args)
-    terms = _load_terms(args, robot, [(args.method, args.data, 1.0)], context)
+    terms = _load_terms(args, robot, [(args.method, args.data, 1.0, args.tool)], context)
     doc = validate(robot, terms, method=args.method)
     doc["robot"] = str(args.robot)
     doc["data"] = str(args.data)
@@ -762,6 +770,11 @@ def _data_options(parser):
         action="store_true",
         help="accept joint readings outside the robot's ranges / beyond 4 pi",
     )
+    parser.add_argument(
+        "--tool",
+        metavar="NAME",
+        help="the tool of the data rows without a tool column (default: the first tool)",
+    )
 
 
 def make_parser() -> Parser:
@@ -823,8 +836,9 @@ def make_parser() -> Parser:
     p.add_argument(
         "--add",
         action="append",
-        metavar="METHOD:FILE[:WEIGHT]",
-        help="more data by another method (repeatable), e.g. position:pos.csv:10",
+        metavar="METHOD:FILE[:WEIGHT][:tool=NAME]",
+        help="more data (repeatable), e.g. position:pos.csv:10; tool=NAME: its rows' tool "
+        "where the file has no tool column",
     )
     p.add_argument("--weight", type=float, default=1.0, help="weight of the main data")
     p.add_argument("--max-iterations", type=int, default=100)
