@@ -418,23 +418,65 @@ def plane_rows(term: Term, normals, offsets, points) -> jax.Array:
     return jnp.broadcast_to(distance, px.shape)[:, None]
 
 
-def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> jax.Array:
+# What each method's residual reads from the DGM: the position rows P(q) - target, with their
+# analytic derivatives (the point method's with target 0: its terminal points), the pose rows,
+# or the point form's three coordinate arrays.
+_MODEL_SOURCE = {
+    POSITION: "position", POINT: "position", POSE: "pose", PLANE: "xyz", DISTANCE: "xyz"
+}  # fmt: skip
+
+
+def term_models(structure: RobotStructure, params, terms) -> list:
+    """Per term, what its residual reads from the DGM (see _MODEL_SOURCE): one DGM per source
+    over the configurations of all the terms that read it, sliced back per term. Why: each
+    DGM traced under `jax.jacfwd` is compiled once more, so a calibration of three position
+    files (one per tool) compiled three; exact, since the DGM is per configuration."""
+    models = [None] * len(terms)
+    for source in ("position", "pose", "xyz"):
+        members = [i for i, t in enumerate(terms) if _MODEL_SOURCE.get(t.method) == source]
+        if not members:
+            continue
+        group = [terms[i] for i in members]
+        joints = jnp.concatenate([t.joints for t in group]).T
+        tools = None
+        if structure.n_tools > 1:
+            tools = jnp.concatenate([t.tools for t in group])
+        if source == "xyz":
+            out = jnp.stack(terminal_xyz(structure, params, joints, tools), axis=-1)
+        else:
+            width = 6 if source == "pose" else 3
+            targets = jnp.concatenate(
+                [
+                    jnp.zeros((t.n_configs, width), t.joints.dtype) if t.method == POINT
+                    else t.targets
+                    for t in group
+                ]
+            )  # fmt: skip
+            rows = pose_rows if source == "pose" else position_rows
+            out = rows(structure, params, joints, tools, targets)
+        start = 0
+        for i, t in zip(members, group, strict=True):
+            block = out[start : start + t.n_configs]
+            start += t.n_configs
+            models[i] = (block[:, 0], block[:, 1], block[:, 2]) if source == "xyz" else block
+    for i, t in enumerate(terms):
+        if models[i] is None:
+            raise ValueError(f"unknown term kind {t.method!r}; use one of {', '.join(KINDS)}")
+    return models
+
+
+def term_residual(structure: RobotStructure, params, unknowns, term: Term, model=None) -> jax.Array:
     """Model minus measurement for one term, (n_configs, rows_per_config), unweighted; the
-    point method's known distances are `pair_residual`."""
-    if term.method == POSITION:
-        tools = _tools_arg(structure, term)
-        return position_rows(structure, params, term.joints.T, tools, term.targets)
-    if term.method == POSE:
-        tools = _tools_arg(structure, term)
-        return pose_rows(structure, params, term.joints.T, tools, term.targets)
+    point method's known distances are `pair_residual`. ``model``: the term's `term_models`
+    entry, when computed with other terms' (default: computed here)."""
+    if model is None:
+        model = term_models(structure, params, [term])[0]
+    if term.method in (POSITION, POSE):
+        return model
     if term.method == PLANE:
-        points = terminal_points(structure, params, term)
-        return plane_rows(term, *_plane_geometry(term, unknowns, points), points)
+        return plane_rows(term, *_plane_geometry(term, unknowns, model), model)
     if term.method == POINT:
-        tools = _tools_arg(structure, term)
-        zeros = jnp.zeros((term.n_configs, 3), dtype=term.joints.dtype)
-        points = position_rows(structure, params, term.joints.T, tools, zeros)
-        coords = (points[:, 0], points[:, 1], points[:, 2])
+        coords = (model[:, 0], model[:, 1], model[:, 2])
         means = _group_means(term, coords)
         if term.group_size:
             # Contiguous equal groups: each group's mean by a reshape, coordinate by
@@ -447,19 +489,24 @@ def term_residual(structure: RobotStructure, params, unknowns, term: Term) -> ja
         else:
             centred = [c - m[term.labels] for c, m in zip(coords, means, strict=True)]
         return jnp.stack(centred, axis=-1)
-    if term.method == DISTANCE:
-        px, py, pz = terminal_points(structure, params, term)
-        anchor = term.anchor if term.anchor_known else unknowns
-        gap = jnp.sqrt((px - anchor[0]) ** 2 + (py - anchor[1]) ** 2 + (pz - anchor[2]) ** 2)
-        return (gap - (term.targets[:, 0] + anchor[3]))[:, None]
-    raise ValueError(f"unknown term kind {term.method!r}; use one of {', '.join(KINDS)}")
+    # DISTANCE (term_models refused any other kind)
+    px, py, pz = model
+    anchor = term.anchor if term.anchor_known else unknowns
+    gap = jnp.sqrt((px - anchor[0]) ** 2 + (py - anchor[1]) ** 2 + (pz - anchor[2]) ** 2)
+    return (gap - (term.targets[:, 0] + anchor[3]))[:, None]
 
 
-def pair_residual(structure: RobotStructure, params, term: Term) -> jax.Array:
-    """Known distances of the point method: |mean_A - mean_B| - L per pair, (n_pairs,)."""
+def pair_residual(structure: RobotStructure, params, term: Term, points=None) -> jax.Array:
+    """Known distances of the point method: |mean_A - mean_B| - L per pair, (n_pairs,).
+    ``points``: the term's terminal points (n_configs, 3), when already computed."""
     if not term.pairs:
         return jnp.zeros(0)
-    means = _group_means(term, terminal_points(structure, params, term))
+    coords = (
+        terminal_points(structure, params, term)
+        if points is None
+        else (points[:, 0], points[:, 1], points[:, 2])
+    )
+    means = _group_means(term, coords)
     rows = []
     for (a, b), length in zip(term.pairs, term.lengths, strict=True):
         gap = jnp.sqrt(sum((m[a] - m[b]) ** 2 for m in means))
@@ -467,15 +514,19 @@ def pair_residual(structure: RobotStructure, params, term: Term) -> jax.Array:
     return jnp.stack(rows)
 
 
-def weighted_rows(structure: RobotStructure, params, unknowns, term: Term) -> jax.Array:
+def weighted_rows(structure: RobotStructure, params, unknowns, term: Term, model=None) -> jax.Array:
     """The term's weighted residual rows, flat: configurations first, then known distances
-    (weighted by the term's mean weight: they are measurements of the same kind)."""
-    rows = (term.weight[:, None] * term_residual(structure, params, unknowns, term)).reshape(-1)
+    (weighted by the term's mean weight: they are measurements of the same kind).
+    ``model``: as in `term_residual`."""
+    if model is None:
+        model = term_models(structure, params, [term])[0]
+    residual = term_residual(structure, params, unknowns, term, model)
+    rows = (term.weight[:, None] * residual).reshape(-1)
     if not term.pairs:
         return rows
     # The mean over the configurations that count (a rejected outlier has weight 0).
     mean_weight = jnp.sum(term.weight) / jnp.maximum(jnp.sum(term.weight > 0), 1)
-    pair = mean_weight * _pair_weights(term) * pair_residual(structure, params, term)
+    pair = mean_weight * _pair_weights(term) * pair_residual(structure, params, term, model)
     return jnp.concatenate([rows, pair])
 
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._host import device_array
-from ._measurements import Term, weighted_rows
+from ._measurements import Term, term_models, weighted_rows
 from ._robot import Robot, RobotStructure
 from ._runtime import require_x64
 from ._solvers import SOLVERS, Solution, SolverOptions
@@ -136,9 +136,10 @@ class Problem:
     def data_residuals(self, x: jax.Array) -> jax.Array:
         """Stacked weighted data rows, shape (n_data_rows,): the -dY of eq. (3)."""
         unknowns, params = self.split(x)
+        models = term_models(self.structure, params, self.terms)
         blocks = [
-            weighted_rows(self.structure, params, u, term)
-            for term, u in zip(self.terms, unknowns, strict=True)
+            weighted_rows(self.structure, params, u, term, model)
+            for term, u, model in zip(self.terms, unknowns, models, strict=True)
         ]
         return jnp.concatenate(blocks)
 
