@@ -9,8 +9,9 @@ Each calibration is judged by data it was not fitted to, in the source's own met
   the mean of its socket, and the socket distance against 50 mm), for every choice of the
   training position; also the fit of all positions at once (the floor the model reaches).
 * ABB IRB 120 (three tool points per configuration): one robot with three point tools from
-  all 108 rows, 6-fold cross-validation over the 36 configurations (held-out mean error);
-  and each single-point file alone with a quarter held out.
+  all 108 rows, 6-fold cross-validation over the 36 configurations (held-out mean error,
+  three random partitions); and each single-point file alone with a quarter held out (three
+  seeds). The set ``irb120_gains`` does the same with every joint's gain error calibrated.
 * Timing: wall time of each calibration, compile included, in a fresh process per data set.
 
 The data are not in the repository (the IRB 120 files have no licence); pass their folder.
@@ -79,7 +80,15 @@ def panda(root: Path, robot_name: str, prior) -> dict:
             "rows": rows}  # fmt: skip
 
 
-def irb120(root: Path, prior, folds: int = 6) -> dict:
+def _with_gains(doc: dict, gains: bool) -> dict:
+    """A robot file's table with every joint's gain error k_j a parameter (or as filed)."""
+    return {**doc, "gains": True} if gains else doc
+
+
+def irb120(root: Path, prior, folds: int = 6, gains: bool = False, splits: int = 3) -> dict:
+    """The three-tool robot's cross-validation over ``splits`` random partitions of the 36
+    configurations into ``folds`` folds, and each single-point file with a quarter held out
+    (the same ``splits`` seeds); ``gains``: joint gain errors calibrated too."""
     folder = root / "irb120-wu2015"
     base = jaxcal.load_robot(folder / "irb120_cal_point1_meas.toml")
     points, datasets = [], []
@@ -91,13 +100,12 @@ def irb120(root: Path, prior, folds: int = 6) -> dict:
     # One robot, three point tools: the point-1 file with its [tool] replaced.
     doc = tomllib.loads((folder / "irb120_cal_point1_meas.toml").read_text())
     doc["tool"] = [{"name": f"p{k}", "point": p} for k, p in enumerate(points, start=1)]
-    robot = jaxcal.robot_from_dict(doc, source="irb120 three tools")
+    robot = jaxcal.robot_from_dict(_with_gains(doc, gains), source="irb120 three tools")
     joints = datasets[0].joints
     n = joints.shape[0]
-    rng = np.random.default_rng(0)
-    order = rng.permutation(n)
     held_means, nominal_means, statuses, seconds, rejected = [], [], [], [], []
-    for fold in range(folds):
+    partitions = [np.random.default_rng(seed).permutation(n) for seed in range(splits)]
+    for order, fold in ((o, f) for o in partitions for f in range(folds)):
         test = np.sort(order[fold::folds])
         train = np.setdiff1d(np.arange(n), test)
 
@@ -117,15 +125,17 @@ def irb120(root: Path, prior, folds: int = 6) -> dict:
         held_means.append(jaxcal.validate(result.robot, term(test))["mean"] * len(test))
         nominal_means.append(jaxcal.validate(robot, term(test))["mean"] * len(test))
     single = []
-    for k in (1, 2, 3):
-        one = jaxcal.load_robot(folder / f"irb120_cal_point{k}_meas.toml")
+    for k, seed in ((k, seed) for k in (1, 2, 3) for seed in range(splits)):
+        path = folder / f"irb120_cal_point{k}_meas.toml"
+        one = jaxcal.robot_from_dict(_with_gains(tomllib.loads(path.read_text()), gains))
         data = datasets[k - 1]
         term = jaxcal.position_term(one, data.joints, data.targets)
-        train_terms, held_terms = jaxcal.split_holdout([term], 0.25, np.random.default_rng(0))
+        train_terms, held_terms = jaxcal.split_holdout([term], 0.25, np.random.default_rng(seed))
         result = jaxcal.calibrate(one, train_terms, prior=prior)
         single.append(
             {
                 "file": f"cal_point{k}_meas.csv",
+                "seed": seed,
                 "status": result.status,
                 "tool_form": result.tool_form,
                 "iterations": result.iterations,
@@ -134,11 +144,14 @@ def irb120(root: Path, prior, folds: int = 6) -> dict:
                 "nominal_mean": jaxcal.validate(one, held_terms)["mean"],
             }
         )
+    per_split = np.reshape(held_means, (splits, folds)).sum(axis=1) / n
     return {
         "prior": dataclasses.asdict(prior) if prior else None,
+        "gains": gains,
         "folds": folds,
-        "cv_mean": float(np.sum(held_means) / n),
-        "nominal_mean": float(np.sum(nominal_means) / n),
+        "cv_mean": float(per_split[0]),
+        "cv_means": [float(v) for v in per_split],
+        "nominal_mean": float(np.sum(nominal_means[:folds]) / n),
         "statuses": statuses,
         "rejected": rejected,
         "seconds": seconds,
@@ -158,7 +171,7 @@ def real_data_parser(description: str) -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     parser = real_data_parser(__doc__.splitlines()[0])
-    parser.add_argument("--sets", default="panda_1,panda_2,irb120")
+    parser.add_argument("--sets", default="panda_1,panda_2,irb120,irb120_gains")
     args = parser.parse_args(argv)
     jaxcal.configure_runtime(cache_dir=None)
     root = Path(args.realdata)
@@ -167,7 +180,10 @@ def main(argv=None) -> int:
         for label, prior in (("no prior", None), ("prior", PANDA_PRIOR if "panda" in name
                                                     else IRB_PRIOR)):  # fmt: skip
             started = time.perf_counter()
-            result = panda(root, name, prior) if "panda" in name else irb120(root, prior)
+            if "panda" in name:
+                result = panda(root, name, prior)
+            else:
+                result = irb120(root, prior, gains=name.endswith("_gains"))
             result["wall_seconds"] = time.perf_counter() - started
             out[f"{name} / {label}"] = result
             print(f"== {name} / {label} ({result['wall_seconds']:.0f} s)")
@@ -191,16 +207,18 @@ def main(argv=None) -> int:
                             f"{t['socket_distance'] * 1e3:.2f} mm"
                         )
             else:
+                splits = ", ".join(f"{v * 1e3:.3f}" for v in result["cv_means"][1:])
                 print(
                     f"  3 tools, 108 rows, {result['folds']}-fold CV: held-out mean "
-                    f"{result['nominal_mean'] * 1e3:.2f} -> {result['cv_mean'] * 1e3:.3f} mm; "
-                    f"{sorted(set(result['statuses']))}; {max(result['seconds']):.1f} s max; "
-                    f"rejected per fold {result['rejected']}"
+                    f"{result['nominal_mean'] * 1e3:.2f} -> {result['cv_mean'] * 1e3:.3f} mm "
+                    f"(other partitions {splits}); {sorted(set(result['statuses']))}; "
+                    f"{max(result['seconds']):.1f} s max; rejected per fold {result['rejected']}"
                 )
                 for entry in result["single"]:
                     print(
-                        f"  {entry['file']}: {entry['status']} ({entry['tool_form']} tool), "
-                        f"held-out mean {entry['nominal_mean'] * 1e3:.2f} -> "
+                        f"  {entry['file']} (seed {entry['seed']}): {entry['status']} "
+                        f"({entry['tool_form']} tool), held-out mean "
+                        f"{entry['nominal_mean'] * 1e3:.2f} -> "
                         f"{entry['held_out_mean'] * 1e3:.3f} mm, {entry['rejected']} rejected"
                     )
     if args.json:
