@@ -84,6 +84,27 @@ SIM_EXTRA = {"plane-known": (PLANE_ARG,), "point": ("--group-size", "4")}
 # ----------------------------------------------------------------------------- the CLI
 
 
+# A six-axis arm with a general base and three point tools (several tests' robot).
+THREE_TOOL_ARM = {
+    "name": "three-tool arm",
+    "angle_unit": "deg",
+    "base": {"xyz": [0.4, -0.2, 0.05], "rpy": [1.0, -2.0, 30.0]},
+    "joint": [
+        {"alpha": 0.0, "d": 0.0, "r": 0.3, "qmin": -170, "qmax": 170},
+        {"alpha": -90.0, "d": 0.05, "theta": -90.0, "qmin": -100, "qmax": 100},
+        {"alpha": 0.0, "d": 0.3, "qmin": -150, "qmax": 150},
+        {"alpha": -90.0, "d": 0.05, "r": 0.3, "qmin": -170, "qmax": 170},
+        {"alpha": 90.0, "qmin": -120, "qmax": 120},
+        {"alpha": -90.0, "qmin": -170, "qmax": 170},
+    ],
+    "tool": [
+        {"name": "p1", "point": [0.012, 0.011, 0.084]},
+        {"name": "p2", "point": [0.013, -0.0004, 0.098]},
+        {"name": "probe", "point": [-0.01, -0.011, 0.08]},
+    ],
+}
+
+
 def cli(*argv) -> tuple[int, str, str]:
     """`jaxcal ARGV` in-process: (exit status, stdout, stderr). Any exception propagates (and
     fails the test): the contract allows none."""

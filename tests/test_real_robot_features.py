@@ -14,7 +14,7 @@ import re
 import numpy as np
 import numpy_oracle as oracle
 import pytest
-from props_support import cli, mukca_terms
+from props_support import THREE_TOOL_ARM, cli, mukca_terms
 
 import jaxcal
 from jaxcal._calibrate import base_prior, plausibility_sigmas
@@ -51,29 +51,9 @@ def oracle_points(robot: jaxcal.Robot, q, tool: str) -> np.ndarray:
     return np.array(out)
 
 
-ARM = {
-    "name": "three-tool arm",
-    "angle_unit": "deg",
-    "base": {"xyz": [0.4, -0.2, 0.05], "rpy": [1.0, -2.0, 30.0]},
-    "joint": [
-        {"alpha": 0.0, "d": 0.0, "r": 0.3, "qmin": -170, "qmax": 170},
-        {"alpha": -90.0, "d": 0.05, "theta": -90.0, "qmin": -100, "qmax": 100},
-        {"alpha": 0.0, "d": 0.3, "qmin": -150, "qmax": 150},
-        {"alpha": -90.0, "d": 0.05, "r": 0.3, "qmin": -170, "qmax": 170},
-        {"alpha": 90.0, "qmin": -120, "qmax": 120},
-        {"alpha": -90.0, "qmin": -170, "qmax": 170},
-    ],
-    "tool": [
-        {"name": "p1", "point": [0.012, 0.011, 0.084]},
-        {"name": "p2", "point": [0.013, -0.0004, 0.098]},
-        {"name": "probe", "point": [-0.01, -0.011, 0.08]},
-    ],
-}
-
-
 @pytest.fixture(scope="module")
 def arm():
-    return jaxcal.robot_from_dict(ARM)
+    return jaxcal.robot_from_dict(THREE_TOOL_ARM)
 
 
 def test_point_tools_and_general_base_match_the_contracts_product(arm, perturb):
@@ -541,7 +521,7 @@ def test_prior_table_in_the_robot_file(tmp_path, puma):
 
 
 POLAR_TOOLS = dict(
-    ARM,
+    THREE_TOOL_ARM,
     tool=[
         {"name": "probe", "gamma": 25.0, "b": 0.02, "alpha": 12.0, "d": 0.013, "theta": 30.0,
          "r": 0.09},

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
-from test_tool_files import ARM
+from props_support import THREE_TOOL_ARM
 
 import jaxcal
 from jaxcal._measurements import weighted_rows
@@ -16,7 +16,7 @@ def test_one_dgm_per_kind_gives_each_terms_own_rows_and_jacobian():
     """A problem of two position terms, a pose term, an unknown plane, points with a known
     distance and a ball bar: the stacked rows and their W from the batched DGM equal each
     term's rows computed alone."""
-    arm = jaxcal.robot_from_dict(ARM)
+    arm = jaxcal.robot_from_dict(THREE_TOOL_ARM)
     rng = np.random.default_rng(24)
     real = perturb(arm, ErrorScale(1e-3, 1e-3), rng)
     terms = []

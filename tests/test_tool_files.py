@@ -7,30 +7,13 @@ import json
 
 import numpy as np
 import pytest
-from props_support import cli
+from props_support import THREE_TOOL_ARM, cli
 
 import jaxcal
 from jaxcal._data import load_data
 from jaxcal._simulate import ErrorScale, perturb, simulate_data
 from jaxcal._validate import holdout_rows
 
-ARM = {
-    "name": "three-tool arm",
-    "base": {"xyz": [0.4, -0.2, 0.05], "rpy": [0.02, -0.03, 0.5]},
-    "joint": [
-        {"alpha": 0.0, "d": 0.0, "r": 0.3, "qmin": -3.0, "qmax": 3.0},
-        {"alpha": -1.5708, "d": 0.05, "theta": -1.5708, "qmin": -1.7, "qmax": 1.7},
-        {"alpha": 0.0, "d": 0.3, "qmin": -2.6, "qmax": 2.6},
-        {"alpha": -1.5708, "d": 0.05, "r": 0.3, "qmin": -3.0, "qmax": 3.0},
-        {"alpha": 1.5708, "qmin": -2.1, "qmax": 2.1},
-        {"alpha": -1.5708, "qmin": -3.0, "qmax": 3.0},
-    ],
-    "tool": [
-        {"name": "p1", "point": [0.012, 0.011, 0.084]},
-        {"name": "p2", "point": [0.013, -0.0004, 0.098]},
-        {"name": "probe", "point": [-0.01, -0.011, 0.08]},
-    ],
-}
 TOOLS = ("p1", "p2", "probe")
 
 
@@ -39,7 +22,7 @@ def files(tmp_path_factory):
     """The arm's file, a real robot, its rows of the three tools at 30 configurations: one
     file per tool (no tool column) and the same rows in one file with a tool column."""
     tmp = tmp_path_factory.mktemp("tools")
-    arm = jaxcal.robot_from_dict(ARM)
+    arm = jaxcal.robot_from_dict(THREE_TOOL_ARM)
     rng = np.random.default_rng(21)
     real = perturb(arm, ErrorScale(1e-3, 1e-3), rng)
     data, _ = simulate_data(real, arm, "position", 30, rng, tools=[0, 1, 2])
@@ -142,7 +125,7 @@ def test_bad_tool_options_are_one_line_errors(files, option, fragment):
 def test_a_held_out_configuration_leaves_every_term():
     """Two terms measured at the same readings and one at others: a configuration held out
     of one of the first two is held out of both, and each term keeps its share."""
-    arm = jaxcal.robot_from_dict(ARM)
+    arm = jaxcal.robot_from_dict(THREE_TOOL_ARM)
     rng = np.random.default_rng(23)
     q = rng.uniform(-1, 1, (40, 6))
     other = rng.uniform(-1, 1, (20, 6))
