@@ -96,7 +96,7 @@ def test_validate_scores_the_named_tool(files):
         )
         assert code == 0, err
         means.append(json.loads(out)["mean"])
-    # The probe's rows scored as p1's are ~2.5 cm off; as the probe's, exact.
+    # The probe's rows scored as p1's are ~3 cm off (the two tool points); as its own, exact.
     assert means[1] < 1e-10 < 1e-2 < means[0]
 
 
