@@ -263,8 +263,8 @@ def holdout_rows(terms, fraction: float, rng: np.random.Generator):
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"--holdout {fraction}: give a fraction between 0 and 1 (e.g. 0.2)")
     held: set[int] = set()
-    masks = []
-    for term, units in zip(terms, _shared_units(terms), strict=True):
+    per_term = _shared_units(terms)
+    for term, units in zip(terms, per_term, strict=True):
         unique = np.unique(units)
         n_held = int(round(fraction * unique.size))
         minimum_train = 2 if term.method == POINT else 1
@@ -278,9 +278,8 @@ def holdout_rows(terms, fraction: float, rng: np.random.Generator):
         more = n_held - int(already.sum())
         if more > 0:
             held.update(int(u) for u in rng.choice(unique[~already], size=more, replace=False))
-        masks.append(units)
     out = []
-    for units in masks:
+    for units in per_term:
         mask = np.isin(units, list(held))
         out.append((np.flatnonzero(~mask), np.flatnonzero(mask)))
     return out
