@@ -89,6 +89,9 @@ NOISE_FACTOR = 3.0  # ... or, with the noise given, below this x the noise (a me
 #                     noise can exceed GOOD_RMS; without it such data always run the search)
 AGREE_REL = 1e-2  # restarts stop when one ends within 1% of the best cost (the same minimum)
 AGREE_MAX = 0.05  # ... and that best is within this x the initial normalised RMS
+AGREE_ABS = 1e-3  # ... or below this (m): 10 x GOOD_RMS and a tenth of the wrong minima's
+#                   1e-2 m; a real probe's floor (noise and unmodelled errors, 0.1-1 mm) can
+#                   sit above AGREE_MAX x a real robot's initial RMS of a few mm
 EXACT_RMS = 1e-9  # m: the wide polish runs when the polish's RMS > 2 s x the search's + this
 MAX_SCALE = 10.0  # an attempt whose tool point's distance to the last axis fell below
 #                   1 / MAX_SCALE x the nominal one counts as folded (the base set would need
@@ -439,8 +442,11 @@ def search(plan: RobustPlan, problem: Problem, x0, qr, options, key, unit=1.0):
         x, cost, it, folded = attempt(i, sub)
         # Two attempts ending in the same minimum stop the restarts when that minimum is not
         # far above the noise floor (wrong minima of the studies sit at >= 0.15 x the initial
-        # normalised RMS, real data with unmodelled errors at a few %).
-        plausible = jnp.sqrt(2.0 * best / m) <= AGREE_MAX * nrms0
+        # normalised RMS and >= 1e-2 m, real data with unmodelled errors at a few % or
+        # 0.1-1 mm: 276 simulated touches with 0.3 mm noise end at 0.15 x, where the seven
+        # further restarts found nothing better and took ~0.6 s).
+        best_rms = jnp.sqrt(2.0 * best / m)
+        plausible = (best_rms <= AGREE_MAX * nrms0) | (best_rms <= AGREE_ABS * unit)
         agreed = (
             ~folded & plausible & jnp.isfinite(best) & (jnp.abs(cost - best) <= AGREE_REL * best)
         )

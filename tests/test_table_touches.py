@@ -97,12 +97,19 @@ def table_touches():
     return nominal, real, method.build_term(nominal, data, jaxcal.Context())
 
 
+@pytest.fixture(scope="module")
+def without_prior(table_touches):
+    """The touches calibrated without a prior (the robust solve runs its search)."""
+    nominal, _, term = table_touches
+    return jaxcal.calibrate(nominal, term)
+
+
 def _lengths(robot):
     return {n: float(robot.param(n)) for n in robot.parameter_names if n[0] in "drxyz"}
 
 
 def test_table_touches_with_a_prior_find_the_real_lengths_and_without_one_are_flagged(
-    table_touches,
+    table_touches, without_prior
 ):
     """With a prior the calibration converges and every identified length lands within
     2.5 mm of the real robot's (the real robot is up to 3 mm off nominal here; nominal is
@@ -116,7 +123,7 @@ def test_table_touches_with_a_prior_find_the_real_lengths_and_without_one_are_fl
     identified = set(result.identifiability.identifiable)
     for name in after:
         assert abs(after[name] - truth[name]) < (2.5e-3 if name in identified else 0.01), name
-    free = jaxcal.calibrate(nominal, term)
+    free = without_prior
     if free.status == "converged":
         after = _lengths(free.robot)
         assert all(abs(after[n] - truth[n]) < 0.01 for n in after), free.message
@@ -124,6 +131,33 @@ def test_table_touches_with_a_prior_find_the_real_lengths_and_without_one_are_fl
         assert free.status == "implausible", free.message
         # A collapse along the valley is named as such, not as a robot the data determine.
         assert "degenerate valley" in free.message and "determine it" not in free.message
+
+
+def test_restarts_stop_when_two_attempts_agree_at_a_probe_floor(
+    table_touches, without_prior, monkeypatch
+):
+    """The probe's floor (0.3 mm here) sits at ~0.2 x the initial normalised RMS, above
+    AGREE_MAX, so only the absolute bound AGREE_ABS lets two agreeing attempts stop the
+    restarts. Independent truth: the search with every restart run (AGREE_ABS = 0) ends in
+    the same calibration."""
+    from jaxcal import _basin as basin
+
+    nominal, _, term = table_touches
+    found = without_prior.search
+    assert found["searched"] and found["attempts"] == 2
+    assert found["search_normalised_rms"] > basin.AGREE_MAX
+    assert without_prior.rms_after < basin.AGREE_ABS
+    # The search program reads the constant when traced: retrace it with the bound off (and
+    # after the test, with the bound back on).
+    monkeypatch.setattr(basin, "AGREE_ABS", 0.0)
+    basin._search_jit.clear_cache()
+    try:
+        every = jaxcal.calibrate(nominal, term)
+    finally:
+        basin._search_jit.clear_cache()
+    assert every.search["attempts"] > found["attempts"]  # the restarts ran
+    assert every.status == without_prior.status
+    np.testing.assert_allclose(np.asarray(every.x), np.asarray(without_prior.x), atol=1e-12)
 
 
 def test_a_valley_of_the_arm_is_not_searched_again_with_the_tool_as_a_point(tmp_path, monkeypatch):
