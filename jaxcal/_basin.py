@@ -444,7 +444,7 @@ def search(plan: RobustPlan, problem: Problem, x0, qr, options, key, unit=1.0):
         # far above the noise floor (wrong minima of the studies sit at >= 0.15 x the initial
         # normalised RMS and >= 1e-2 m, real data with unmodelled errors at a few % or
         # 0.1-1 mm: 276 simulated touches with 0.3 mm noise end at 0.15 x, where the seven
-        # further restarts found nothing better and took ~1.4 s of its 1.8).
+        # further restarts found nothing better and took ~1.4 s of its 1.7).
         best_rms = jnp.sqrt(2.0 * best / m)
         plausible = (best_rms <= AGREE_MAX * nrms0) | (best_rms <= AGREE_ABS * unit)
         agreed = (
