@@ -12,6 +12,7 @@ import pytest
 from props_support import cli
 
 import jaxcal
+from jaxcal import _basin as basin
 
 MOTOMAN = Path(__file__).resolve().parents[1] / "benchmarks" / "motoman_like.toml"
 
@@ -140,8 +141,6 @@ def test_restarts_stop_when_two_attempts_agree_at_a_probe_floor(
     AGREE_MAX, so only the absolute bound AGREE_ABS lets two agreeing attempts stop the
     restarts. Independent truth: the search with every restart run (AGREE_ABS = 0) ends in
     the same calibration."""
-    from jaxcal import _basin as basin
-
     nominal, _, term = table_touches
     found = without_prior.search
     assert found["searched"] and found["attempts"] == 2
